@@ -1,0 +1,236 @@
+"""The DQN-family quantile learner (QR-DQN, Sec. 3.1.2) with pluggable action criteria.
+
+One class serves QR-DQN, DLTV, p-DLTV, PQR and the PQR schedule ablations; they differ only in
+:func:`QuantileAgent.scores`, the criterion that ranks actions (see ``config.ALGORITHMS``).
+
+What t counts: agent steps, i.e. environment interactions of a run, t = 1 for the first
+action. At step t the agent draws the step's randomness once (PQR's xi_t, p-DLTV's c_t), picks
+the behaviour action at s_t with it, and -- when an update happens at step t -- reuses the same
+draw to pick the target actions a* at the sampled next states (Alg. 1 samples one xi per t).
+
+Which action enters the target (``target_action``): the algorithm boxes (Alg. 1, 2) write
+T theta_j = r + gamma theta_j(s', a*) with a* chosen by the criterion, and PDBOO
+(Sec. 3.2.1) is defined with a*(xi) in the target; Thm 3.2.3 needs Delta_t summable exactly
+because the perturbed action enters the target. So the text implies ``criterion``, our
+default. ``greedy`` makes the criterion a behaviour policy only. In both cases the target
+*values* are the unperturbed quantiles of the target network (no double Q-learning, App. A.2).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from distalign.distributional import criteria as C
+from distalign.distributional.config import PER_RUN_FIELDS, AgentConfig
+from distalign.distributional.losses import midpoint_taus, quantile_huber_loss
+from distalign.distributional.networks import BatchedQuantileMLP
+from distalign.distributional.replay import RunReplay
+from distalign.errors import UserError, require
+
+
+def obs_layout(space: spaces.Space) -> tuple[bool, int, tuple[int, ...]]:
+    """(discrete?, network input size, stored shape) of an observation space."""
+    if isinstance(space, spaces.Discrete):
+        return True, int(space.n), ()
+    if isinstance(space, spaces.Box):
+        return False, int(np.prod(space.shape)), tuple(space.shape)
+    raise UserError(f"unsupported observation space {space}; use Box or Discrete")
+
+
+class QuantileAgent:
+    """R synchronous, independent quantile learners sharing one set of tensor ops."""
+
+    def __init__(self, configs: list[AgentConfig], obs_space: spaces.Space, n_actions: int,
+                 seeds: list[int], capacity: int):
+        require(len(configs) == len(seeds) >= 1, "need one config and one seed per run")
+        base = configs[0]
+        for cfg in configs[1:]:
+            diff = {k for k, v in cfg.to_dict().items() if base.to_dict()[k] != v}
+            require(diff <= set(PER_RUN_FIELDS),
+                    f"runs in one batch may only differ in {PER_RUN_FIELDS}, not {sorted(diff)}")
+        self.cfg = base
+        self.algo = base.algorithm
+        self.n_runs = len(configs)
+        self.n_actions = n_actions
+        self.device = torch.device(base.device)
+        self.discrete_obs, in_dim, obs_shape = obs_layout(obs_space)
+        self.in_dim = in_dim
+        self.net = BatchedQuantileMLP(in_dim, n_actions, base.n_quantiles, base.hidden, seeds,
+                                      self.device)
+        self.target_net = copy.deepcopy(self.net).requires_grad_(False)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=base.lr, eps=base.adam_eps,
+                                    fused=True)
+        self.taus = midpoint_taus(base.n_quantiles, device=self.device)
+        self.c = torch.tensor([cfg.c for cfg in configs], dtype=torch.float64)
+        self.delta0 = torch.tensor([cfg.delta0 for cfg in configs], dtype=torch.float64)
+        mix = np.random.SeedSequence([int(s) for s in seeds]).generate_state(1)[0]
+        self.gen = torch.Generator().manual_seed(int(mix))
+        self.replay = RunReplay(self.n_runs, max(1, min(base.memory_size, capacity)), obs_shape,
+                                self.discrete_obs, self.device)
+        # Finite observation spaces no larger than a minibatch: evaluate the network once on
+        # every state and index into it (exactly the same outputs, far fewer FLOPs).
+        self._eye = None
+        if self.discrete_obs and in_dim <= base.batch_size:
+            self._eye = torch.eye(in_dim, device=self.device).expand(self.n_runs, -1, -1)
+        self.t = 0
+        self.updates = 0
+        self._draw: dict = {}
+        self.last_loss = float("nan")
+
+    # ----------------------------------------------------------------------------- encoding
+    def _as_input(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.discrete_obs:
+            return torch.nn.functional.one_hot(obs, self.in_dim).float()
+        return obs.reshape(*obs.shape[:2], -1).float()
+
+    def quantiles(self, net: BatchedQuantileMLP, obs: torch.Tensor) -> torch.Tensor:
+        """Quantile locations (R, K, A, N) at observations ``obs`` (R, K, ...)."""
+        if self._eye is not None:
+            table = net(self._eye)  # (R, S, A, N)
+            n = table.shape[-1]
+            flat = table.view(self.n_runs, self.in_dim, -1)
+            out = flat.gather(1, obs.unsqueeze(-1).expand(-1, -1, flat.shape[-1]))
+            return out.view(*obs.shape, self.n_actions, n)
+        return net(self._as_input(obs))
+
+    def to_tensor(self, obs) -> torch.Tensor:
+        """Observations of R runs (numpy) -> tensor (R, 1, ...)."""
+        dtype = torch.int64 if self.discrete_obs else torch.float32
+        return torch.as_tensor(np.asarray(obs), dtype=dtype, device=self.device).unsqueeze(1)
+
+    # ---------------------------------------------------------------------------- criterion
+    def draw(self, t: int) -> dict:
+        """The step's randomness and schedule values, one per run (Alg. 1 / Alg. 2)."""
+        tt = torch.full((self.n_runs,), float(t), dtype=torch.float64)
+        kind = self.algo.criterion
+        if kind == "dltv":
+            return {"coef": C.dltv_coefficient(tt, self.c)}
+        if kind == "pdltv":
+            return {"coef": C.pdltv_coefficient(tt, self.c, self.gen)}
+        if kind == "pqr":
+            n = self.cfg.n_quantiles
+            delta = C.pqr_delta(tt, self.delta0, self.algo.schedule, self.cfg.pqr_eps)
+            if self.algo.sampler == "opt":
+                x = C.opt_direction(n, (self.n_runs,))
+            else:
+                x = C.sample_dirichlet(self.gen, self.cfg.beta, n, (self.n_runs,))
+            return {"xi": C.pqr_perturbation(x, delta), "delta": delta}
+        return {}
+
+    def scores(self, q: torch.Tensor, draw: dict, criterion: str | None = None) -> torch.Tensor:
+        """Action scores (R, K, A) of quantiles ``q`` (R, K, A, N) under a criterion."""
+        kind = criterion or self.algo.criterion
+        if kind == "greedy":
+            return C.quantile_mean(q)
+        if kind in ("dltv", "pdltv"):
+            coef = draw["coef"].to(q.dtype).view(-1, 1, 1)
+            return C.quantile_mean(q) + coef * torch.sqrt(C.left_truncated_variance(q))
+        xi = draw["xi"].to(q.dtype).unsqueeze(1)  # (R, 1, N): one xi per run, every state
+        return C.perturbed_mean(q, xi)
+
+    def epsilon(self, t: int) -> float:
+        c = self.cfg
+        return float(C.linear_epsilon(t, c.eps_start, c.eps_end, c.eps_decay_steps))
+
+    # ------------------------------------------------------------------------------ acting
+    @torch.no_grad()
+    def act(self, obs) -> np.ndarray:
+        """Behaviour actions (R,) at step t = self.t + 1."""
+        t = self.t + 1
+        r = self.n_runs
+        if t <= self.cfg.start_steps:
+            self._draw = {}
+            return torch.randint(0, self.n_actions, (r,), generator=self.gen).numpy()
+        self._draw = self.draw(t)
+        q = self.quantiles(self.net, self.to_tensor(obs))
+        actions = self.scores(q, self._draw).argmax(dim=-1).squeeze(1).cpu()
+        if self.algo.epsilon_greedy:
+            actions = self._epsilon_mix(actions, self.epsilon(t))
+        return actions.numpy()
+
+    @torch.no_grad()
+    def act_eval(self, obs, epsilon: float | None = None) -> np.ndarray:
+        """Evaluation actions: greedy on the mean with epsilon_eval (Table A.1)."""
+        q = self.quantiles(self.net, self.to_tensor(obs))
+        actions = C.quantile_mean(q).argmax(dim=-1).squeeze(1).cpu()
+        return self._epsilon_mix(actions, self.cfg.eps_eval if epsilon is None else epsilon).numpy()
+
+    def _epsilon_mix(self, actions: torch.Tensor, eps: float) -> torch.Tensor:
+        if eps <= 0:
+            return actions
+        r = actions.shape[0]
+        explore = torch.rand(r, generator=self.gen) < eps
+        random = torch.randint(0, self.n_actions, (r,), generator=self.gen)
+        return torch.where(explore, random, actions)
+
+    # ----------------------------------------------------------------------------- learning
+    def observe(self, obs, actions, rewards, next_obs, terminated) -> None:
+        """Store step t's transitions, then update / sync the target as scheduled."""
+        dev = self.device
+        odt = torch.int64 if self.discrete_obs else torch.float32
+        self.replay.add(torch.as_tensor(np.asarray(obs), dtype=odt, device=dev),
+                        torch.as_tensor(np.asarray(actions), dtype=torch.int64, device=dev),
+                        torch.as_tensor(np.asarray(rewards), dtype=torch.float32, device=dev),
+                        torch.as_tensor(np.asarray(next_obs), dtype=odt, device=dev),
+                        torch.as_tensor(np.asarray(terminated), dtype=torch.float32, device=dev))
+        self.t += 1
+        cfg = self.cfg
+        if self.t > cfg.start_steps and self.t % cfg.update_interval == 0:
+            self.update()
+        if self.t % cfg.target_update_interval == 0:
+            self.target_net.load_state_dict(self.net.state_dict())
+
+    def target_quantiles(self, rewards, next_obs, terminated) -> torch.Tensor:
+        """T theta_j = r + gamma (1 - done) theta_j^-(s', a*) (Alg. 1 / 2), shape (R, B, N)."""
+        with torch.no_grad():
+            q_next = self.quantiles(self.target_net, next_obs)  # (R, B, A, N)
+            crit = "greedy" if (self.algo.criterion == "greedy"
+                                or self.cfg.target_action == "greedy") else None
+            a_star = self.scores(q_next, self._draw, crit).argmax(dim=-1)
+            n = q_next.shape[-1]
+            theta = q_next.gather(2, a_star[..., None, None].expand(-1, -1, 1, n)).squeeze(2)
+            not_done = (1.0 - terminated).unsqueeze(-1)
+            return rewards.unsqueeze(-1) + self.cfg.gamma * not_done * theta
+
+    def update(self) -> float:
+        obs, actions, rewards, next_obs, terminated = self.replay.sample(self.cfg.batch_size,
+                                                                         self.gen)
+        target = self.target_quantiles(rewards, next_obs, terminated)
+        q = self.quantiles(self.net, obs)
+        n = q.shape[-1]
+        pred = q.gather(2, actions[..., None, None].expand(-1, -1, 1, n)).squeeze(2)
+        loss = quantile_huber_loss(pred.reshape(-1, n), target.reshape(-1, n), self.taus,
+                                   self.cfg.kappa, self.cfg.loss_backend)
+        self.opt.zero_grad(set_to_none=True)
+        # Sum of the runs' mean losses: each run gets exactly its own gradient.
+        (loss * self.n_runs).backward()
+        self.opt.step()
+        self.updates += 1
+        self.last_loss = float(loss.detach())
+        return self.last_loss
+
+    # -------------------------------------------------------------------------- inspection
+    @torch.no_grad()
+    def quantiles_at(self, obs) -> np.ndarray:
+        """Online-network quantiles (R, A, N) at one observation per run."""
+        return self.quantiles(self.net, self.to_tensor(obs)).squeeze(1).cpu().numpy()
+
+    # ---------------------------------------------------------------------------- checkpoint
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "target": self.target_net.state_dict(),
+                "opt": self.opt.state_dict(), "replay": self.replay.state_dict(),
+                "gen": self.gen.get_state(), "t": torch.tensor(self.t),
+                "updates": torch.tensor(self.updates)}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.net.load_state_dict(sd["net"])
+        self.target_net.load_state_dict(sd["target"])
+        self.opt.load_state_dict(sd["opt"])
+        self.replay.load_state_dict(sd["replay"])
+        self.gen.set_state(sd["gen"])
+        self.t = int(sd["t"])
+        self.updates = int(sd["updates"])

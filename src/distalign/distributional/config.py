@@ -1,0 +1,131 @@
+"""The one config dataclass of the DQN-family quantile learner, and the algorithm registry.
+
+Defaults are Table A.1's N-Chain column. Every field has a help text in its metadata; the CLI
+builds its ``train`` options from these fields, so a new field is a new option.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from distalign.distributional.losses import BACKENDS
+from distalign.errors import require
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """How an algorithm picks actions: the criterion, its schedule and where it applies."""
+
+    criterion: str  # "greedy" (with epsilon), "dltv", "pdltv", "pqr"
+    epsilon_greedy: bool
+    schedule: str = "power"  # PQR's Delta_t: power | constant | sqrt_log
+    sampler: str = "dirichlet"  # PQR's x: dirichlet | opt
+    summary: str = ""
+
+
+ALGORITHMS: dict[str, Algorithm] = {
+    "qrdqn": Algorithm("greedy", True, summary="QR-DQN, epsilon-greedy on the mean (Sec. 3.1.2)"),
+    "dltv": Algorithm("dltv", False, summary="mean + c sqrt(log t/t) sigma_+ (Sec. 3.1.2)"),
+    "pdltv": Algorithm("pdltv", False, summary="p-DLTV, c_t ~ c N(0, ln t/t) (Alg. 2)"),
+    "pqr": Algorithm("pqr", False, "power", "dirichlet",
+                     "PQR, Delta_t = Delta_0 t^-(1+eps), x ~ Dir(beta) (Alg. 1)"),
+    "pqr-fixed": Algorithm("pqr", False, "constant", "dirichlet",
+                           "PQR ablation 1/t^0: fixed ambiguity set"),
+    "pqr-opt": Algorithm("pqr", False, "power", "opt",
+                         "PQR ablation OPT: x = [0..0, 1], PQR's schedule"),
+    "pqr-sqrtlog": Algorithm("pqr", False, "sqrt_log", "dirichlet",
+                             "PQR ablation: p-DLTV's schedule sqrt(log t / t)"),
+    "pqr-sqrtlog-opt": Algorithm("pqr", False, "sqrt_log", "opt",
+                                 "PQR ablation: sqrt(log t / t) + OPT (DLTV-like)"),
+}
+
+TARGET_ACTIONS = ("criterion", "greedy")
+
+
+def _f(default, help: str, **kw):
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Hyperparameters of one quantile learner (Table A.1, N-Chain column by default)."""
+
+    algo: str = _f("qrdqn", "algorithm: " + ", ".join(ALGORITHMS))
+    n_quantiles: int = _f(200, "number of quantiles N")
+    hidden: tuple[int, ...] = _f((64, 64), "MLP hidden sizes (not given by the text)")
+    batch_size: int = _f(64, "minibatch size")
+    lr: float = _f(5e-5, "Adam learning rate")
+    adam_eps: float = _f(0.01 / 32, "Adam epsilon (QR-DQN's 0.01/32; the text is silent)")
+    gamma: float = _f(0.9, "discount factor")
+    kappa: float = _f(1.0, "Huber threshold kappa (0 = plain quantile loss)")
+    memory_size: int = _f(1_000_000, "replay capacity (allocated as min(capacity, steps))")
+    start_steps: int = _f(500, "uniform random actions and no updates for t <= start_steps")
+    update_interval: int = _f(1, "agent steps between gradient updates")
+    target_update_interval: int = _f(25, "agent steps between target-network copies")
+    eps_start: float = _f(1.0, "epsilon-greedy start value (qrdqn only)")
+    eps_end: float = _f(0.01, "epsilon-greedy final value (qrdqn only)")
+    eps_decay_steps: int = _f(2500, "steps of linear epsilon annealing (qrdqn only)")
+    eps_eval: float = _f(1e-3, "epsilon of evaluation episodes")
+    c: float = _f(50.0, "DLTV / p-DLTV bonus coefficient c")
+    delta0: float = _f(500.0, "PQR initial perturbation bound Delta_0")
+    pqr_eps: float = _f(1e-3, "PQR schedule exponent epsilon in t^-(1+epsilon)")
+    beta: float = _f(0.05, "Dirichlet concentration beta (x ~ Dir(beta 1^N))")
+    target_action: str = _f(
+        "criterion",
+        "which action enters the Bellman target for dltv/pdltv/pqr: 'criterion' (the "
+        "algorithm boxes, Alg. 1/2, and PDBOO's a*(xi)) or 'greedy' (argmax of the mean; the "
+        "criterion then only picks behaviour actions). qrdqn always uses greedy.",
+    )
+    loss_backend: str = _f("auto", "quantile Huber implementation: " + ", ".join(BACKENDS))
+    device: str = _f("cpu", "torch device (cpu, cuda, cuda:0, ...)")
+
+    def __post_init__(self) -> None:
+        require(self.algo in ALGORITHMS,
+                f"unknown algorithm {self.algo!r}; choose from {', '.join(ALGORITHMS)}")
+        require(self.n_quantiles >= 2, f"n_quantiles must be >= 2, got {self.n_quantiles}")
+        require(all(h >= 1 for h in self.hidden), f"hidden sizes must be >= 1, got {self.hidden}")
+        require(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
+        require(self.lr > 0, f"lr must be > 0, got {self.lr}")
+        require(self.adam_eps > 0, f"adam_eps must be > 0, got {self.adam_eps}")
+        require(0.0 <= self.gamma < 1.0, f"gamma must be in [0, 1), got {self.gamma}")
+        require(self.kappa >= 0, f"kappa must be >= 0, got {self.kappa}")
+        require(self.memory_size >= 1, f"memory_size must be >= 1, got {self.memory_size}")
+        require(self.start_steps >= 0, f"start_steps must be >= 0, got {self.start_steps}")
+        require(self.update_interval >= 1, "update_interval must be >= 1")
+        require(self.target_update_interval >= 1, "target_update_interval must be >= 1")
+        for name in ("eps_start", "eps_end", "eps_eval"):
+            v = getattr(self, name)
+            require(0.0 <= v <= 1.0, f"{name} must be in [0, 1], got {v}")
+        require(self.eps_decay_steps >= 1, "eps_decay_steps must be >= 1")
+        require(self.c >= 0, f"c must be >= 0, got {self.c}")
+        require(self.delta0 >= 0, f"delta0 must be >= 0, got {self.delta0}")
+        require(self.pqr_eps > 0, f"pqr_eps must be > 0, got {self.pqr_eps}")
+        require(self.beta > 0, f"beta must be > 0, got {self.beta}")
+        require(self.target_action in TARGET_ACTIONS,
+                f"target_action must be one of {TARGET_ACTIONS}, got {self.target_action!r}")
+        require(self.loss_backend in BACKENDS,
+                f"loss_backend must be one of {BACKENDS}, got {self.loss_backend!r}")
+
+    @property
+    def algorithm(self) -> Algorithm:
+        return ALGORITHMS[self.algo]
+
+    def replace(self, **changes) -> AgentConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# Fields that may differ between runs trained together in one batch.
+PER_RUN_FIELDS = ("c", "delta0")
+
+PRESETS: dict[str, dict] = {
+    # Table A.1, N-Chain column (the dataclass defaults).
+    "nchain": {},
+    # Table A.1, LunarLander column.
+    "lunarlander": dict(batch_size=128, n_quantiles=170, hidden=(256, 256), memory_size=100_000,
+                        lr=1.5e-3, gamma=0.99, update_interval=1, target_update_interval=1,
+                        start_steps=10_000, eps_decay_steps=100_000, delta0=5e4),
+}
