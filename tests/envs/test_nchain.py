@@ -372,8 +372,19 @@ def test_w2_gaussian_closed_form_vs_quadrature(n: int) -> None:
     assert w2_quantiles_to_law(theta, law) == pytest.approx(math.sqrt(total), rel=1e-7)
 
 
+MIDPOINT_POINTS = 200_000
+
+
+@pytest.fixture(scope="module")
+def right_law_quantile_grid() -> tuple[np.ndarray, np.ndarray]:
+    """u-space midpoint grid and F^-1 on it for Z*(s2, right), computed once (~1 s)."""
+    law = return_law(NChainSpec(), GAMMA, 2, RIGHT)
+    u = (np.arange(MIDPOINT_POINTS) + 0.5) / MIDPOINT_POINTS
+    return u, law.ppf(u)
+
+
 @pytest.mark.parametrize("n", [1, 4, 30])
-def test_w2_mixture_vs_numerical_integration(n: int) -> None:
+def test_w2_mixture_vs_numerical_integration(n: int, right_law_quantile_grid) -> None:
     law = return_law(NChainSpec(), GAMMA, 2, RIGHT)
     rng = np.random.default_rng(n)
     theta = np.sort(np.atleast_1d(law.ppf(_midpoints(n))) + rng.normal(0, 0.05, n))
@@ -390,12 +401,11 @@ def test_w2_mixture_vs_numerical_integration(n: int) -> None:
         )
         total += val
     assert exact == pytest.approx(math.sqrt(total), rel=1e-6)
-    # (b) u-space midpoint rule on 200k points: independent of the breakpoints; its error
+    # (b) u-space midpoint rule on 200k points, independent of the breakpoints; its error
     # comes from the log-singular end cells and is ~1e-4 relative at this resolution
-    m = 200_000
-    u = (np.arange(m) + 0.5) / m
+    u, q = right_law_quantile_grid
     cell = np.minimum((u * n).astype(int), n - 1)
-    midpoint = math.sqrt(np.mean((theta[cell] - law.ppf(u)) ** 2))
+    midpoint = math.sqrt(np.mean((theta[cell] - q) ** 2))
     assert exact == pytest.approx(midpoint, rel=1e-3)
 
 

@@ -41,6 +41,19 @@ def obs_layout(space: spaces.Space) -> tuple[bool, int, tuple[int, ...]]:
     raise UserError(f"unsupported observation space {space}; use Box or Discrete")
 
 
+def _sort_last(x: torch.Tensor) -> torch.Tensor:
+    """Sort along the last axis; numpy's SIMD sort is ~10x faster than torch's on CPU."""
+    if x.device.type == "cpu":
+        return torch.from_numpy(np.sort(x.detach().numpy(), axis=-1))
+    return torch.sort(x, dim=-1)[0]
+
+
+def _argsort_last(x: torch.Tensor) -> torch.Tensor:
+    if x.device.type == "cpu":
+        return torch.from_numpy(np.argsort(x.detach().numpy(), axis=-1))
+    return torch.argsort(x, dim=-1)
+
+
 class QuantileAgent:
     """R synchronous, independent quantile learners sharing one set of tensor ops."""
 
@@ -91,11 +104,32 @@ class QuantileAgent:
         """Quantile locations (R, K, A, N) at observations ``obs`` (R, K, ...)."""
         if self._eye is not None:
             table = net(self._eye)  # (R, S, A, N)
-            n = table.shape[-1]
-            flat = table.view(self.n_runs, self.in_dim, -1)
-            out = flat.gather(1, obs.unsqueeze(-1).expand(-1, -1, flat.shape[-1]))
-            return out.view(*obs.shape, self.n_actions, n)
+            idx = obs[..., None, None].expand(-1, -1, self.n_actions, table.shape[-1])
+            return table.gather(1, idx)
         return net(self._as_input(obs))
+
+    def _rows(self, net: BatchedQuantileMLP, obs: torch.Tensor, actions: torch.Tensor | None,
+              draw: dict | None = None, criterion: str | None = None, sort: bool = False):
+        """Quantiles (R, K, N) of (obs, action) pairs; with ``actions=None`` the action is the
+        criterion's argmax at each observation. Returns (rows, actions)."""
+        if self._eye is not None:
+            # Score and index the per-state table directly: the (R, K, A, N) tensor of all
+            # actions at every sampled state is never built, nor its gradient.
+            table = net(self._eye)  # (R, S, A, N)
+            r, s, a, n = table.shape
+            if actions is None:
+                actions = self.scores(table, draw, criterion).argmax(dim=-1).gather(1, obs)
+            flat = table.reshape(r, s * a, n)
+            if sort:
+                flat = _sort_last(flat)
+            idx = (obs * a + actions).unsqueeze(-1).expand(-1, -1, n)
+            return flat.gather(1, idx), actions
+        q = net(self._as_input(obs))
+        if actions is None:
+            actions = self.scores(q, draw, criterion).argmax(dim=-1)
+        n = q.shape[-1]
+        rows = q.gather(2, actions[..., None, None].expand(-1, -1, 1, n)).squeeze(2)
+        return rows, actions
 
     def to_tensor(self, obs) -> torch.Tensor:
         """Observations of R runs (numpy) -> tensor (R, 1, ...)."""
@@ -184,27 +218,33 @@ class QuantileAgent:
         if self.t % cfg.target_update_interval == 0:
             self.target_net.load_state_dict(self.net.state_dict())
 
-    def target_quantiles(self, rewards, next_obs, terminated) -> torch.Tensor:
-        """T theta_j = r + gamma (1 - done) theta_j^-(s', a*) (Alg. 1 / 2), shape (R, B, N)."""
+    def target_quantiles(self, rewards, next_obs, terminated, sort: bool = False):
+        """T theta_j = r + gamma (1 - done) theta_j^-(s', a*) (Alg. 1 / 2), shape (R, B, N).
+
+        With ``sort`` (tabular path only) the rows come out ascending: the target table is
+        sorted once and r + c theta is monotone in theta for c >= 0. Returns (target, a*)."""
         with torch.no_grad():
-            q_next = self.quantiles(self.target_net, next_obs)  # (R, B, A, N)
             crit = "greedy" if (self.algo.criterion == "greedy"
                                 or self.cfg.target_action == "greedy") else None
-            a_star = self.scores(q_next, self._draw, crit).argmax(dim=-1)
-            n = q_next.shape[-1]
-            theta = q_next.gather(2, a_star[..., None, None].expand(-1, -1, 1, n)).squeeze(2)
+            theta, a_star = self._rows(self.target_net, next_obs, None, self._draw, crit,
+                                       sort=sort)
             not_done = (1.0 - terminated).unsqueeze(-1)
-            return rewards.unsqueeze(-1) + self.cfg.gamma * not_done * theta
+            return rewards.unsqueeze(-1) + self.cfg.gamma * not_done * theta, a_star
 
     def update(self) -> float:
-        obs, actions, rewards, next_obs, terminated = self.replay.sample(self.cfg.batch_size,
-                                                                         self.gen)
-        target = self.target_quantiles(rewards, next_obs, terminated)
-        q = self.quantiles(self.net, obs)
-        n = q.shape[-1]
-        pred = q.gather(2, actions[..., None, None].expand(-1, -1, 1, n)).squeeze(2)
-        loss = quantile_huber_loss(pred.reshape(-1, n), target.reshape(-1, n), self.taus,
-                                   self.cfg.kappa, self.cfg.loss_backend)
+        """One gradient step on every run's own minibatch (Alg. 1 / 2 output line)."""
+        batch = self.replay.sample(self.cfg.batch_size, self.gen)
+        fast_tabular = (self._eye is not None and self.device.type == "cpu"
+                        and self.cfg.loss_backend in ("auto", "numba"))
+        if fast_tabular:
+            loss = self._tabular_loss(*batch)
+        else:
+            obs, actions, rewards, next_obs, terminated = batch
+            target, _ = self.target_quantiles(rewards, next_obs, terminated)
+            pred, _ = self._rows(self.net, obs, actions)
+            n = pred.shape[-1]
+            loss = quantile_huber_loss(pred.reshape(-1, n), target.reshape(-1, n), self.taus,
+                                       self.cfg.kappa, self.cfg.loss_backend)
         self.opt.zero_grad(set_to_none=True)
         # Sum of the runs' mean losses: each run gets exactly its own gradient.
         (loss * self.n_runs).backward()
@@ -212,6 +252,31 @@ class QuantileAgent:
         self.updates += 1
         self.last_loss = float(loss.detach())
         return self.last_loss
+
+    def _tabular_loss(self, obs, actions, rewards, next_obs, terminated) -> torch.Tensor:
+        """The same loss for finite observation spaces, with the work done once per distinct
+        sample: rows come from per-state tables (sorted / argsorted once per step), and
+        minibatch entries with the same (run, s, a, target row, r) are merged into one row
+        weighted by its multiplicity, which leaves the loss and its gradient unchanged."""
+        target, a_star = self.target_quantiles(rewards, next_obs, terminated, sort=True)
+        table = self.net(self._eye)  # (R, S, A, N)
+        r, s, a, n = table.shape
+        sa = s * a
+        run = torch.arange(r, device=obs.device).unsqueeze(1)
+        pred_id = (run * sa + obs * a + actions).reshape(-1)  # row of the flattened table
+        tgt_id = torch.where(terminated > 0, sa, next_obs * a + a_star).reshape(-1)
+        r_bits = rewards.reshape(-1).contiguous().view(torch.int32).to(torch.int64) & 0xFFFFFFFF
+        key = ((pred_id * (sa + 1) + tgt_id) << 32) | r_bits
+        _, first, counts = np.unique(key.numpy(), return_index=True, return_counts=True)
+        sel = torch.from_numpy(first)
+        rows = pred_id[sel]
+        flat = table.reshape(r * sa, n)
+        with torch.no_grad():
+            order = _argsort_last(flat.detach())[rows]
+        return quantile_huber_loss(flat.index_select(0, rows), target.reshape(-1, n)[sel],
+                                   self.taus, self.cfg.kappa, self.cfg.loss_backend,
+                                   target_sorted=True, pred_order=order,
+                                   sample_weights=torch.from_numpy(counts).double())
 
     # -------------------------------------------------------------------------- inspection
     @torch.no_grad()

@@ -57,7 +57,8 @@ def _check(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: 
 
 
 def quantile_huber_loss_naive(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor,
-                              kappa: float = 1.0) -> torch.Tensor:
+                              kappa: float = 1.0,
+                              sample_weights: torch.Tensor | None = None) -> torch.Tensor:
     """Reference pairwise implementation of the loss above (Sec. 3.1.2): O(N N') memory."""
     _check(pred, target, taus, kappa)
     u = target.unsqueeze(1) - pred.unsqueeze(2)  # (M, N, N'): u_ij = T theta_j - theta_i
@@ -67,7 +68,11 @@ def quantile_huber_loss_naive(pred: torch.Tensor, target: torch.Tensor, taus: to
     else:
         lk = u.abs()
     w = (taus.view(1, -1, 1) - (u < 0).to(pred.dtype)).abs()
-    return (w * lk).mean(dim=2).sum(dim=1).mean()
+    per_sample = (w * lk).mean(dim=2).sum(dim=1)
+    if sample_weights is None:
+        return per_sample.mean()
+    sw = sample_weights.to(per_sample.dtype)
+    return (per_sample * sw).sum() / sw.sum()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -99,8 +104,9 @@ def _regions_torch(pred, ts, c1, c2, taus, kappa):
     return val, grad / n_t
 
 
-def _fast_torch(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: float):
-    ts, _ = torch.sort(target.detach(), dim=1)
+def _fast_torch(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: float,
+                target_sorted: bool = False, pred_order=None):
+    ts = target.detach() if target_sorted else torch.sort(target.detach(), dim=1)[0]
     t64 = ts.double()
     zeros = torch.zeros_like(t64[:, :1])
     c1 = torch.cat([zeros, torch.cumsum(t64, dim=1)], dim=1)
@@ -110,12 +116,12 @@ def _fast_torch(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, ka
 
 if _nb is not None:
 
-    @_nb.njit(parallel=True, fastmath=False, cache=True, nogil=True)
+    @_nb.njit(cache=True, nogil=True)
     def _qh_kernel(pred, order, ts, taus, kappa, loss, grad):  # pragma: no cover - jitted
         m, n = pred.shape
         n_t = ts.shape[1]
         k_lin = kappa if kappa > 0 else 1.0
-        for b in _nb.prange(m):
+        for b in range(m):
             tb = ts[b]
             pb = pred[b]
             ob = order[b]
@@ -131,10 +137,27 @@ if _nb is not None:
                 s2 += x * x
                 c1[j + 1] = s1
                 c2[j + 1] = s2
+            tot = 0.0
+            if tb[0] == tb[n_t - 1]:
+                # A single atom (e.g. the target of a terminal transition): O(1) per location.
+                c0 = np.float64(tb[0])
+                for i in range(n):
+                    th = np.float64(pb[i])
+                    tau = np.float64(taus[i])
+                    u = c0 - th
+                    w = tau if u >= 0 else 1.0 - tau
+                    au = abs(u)
+                    if kappa > 0 and au <= kappa:
+                        tot += w * 0.5 * u * u
+                        grad[b, i] = -w * u
+                    else:
+                        tot += w * k_lin * (au - 0.5 * kappa)
+                        grad[b, i] = -w * k_lin * (1.0 if u > 0 else (-1.0 if u < 0 else 0.0))
+                loss[b] = tot
+                continue
             lo = 0
             mid = 0
             hi = 0
-            tot = 0.0
             for r in range(n):  # visit locations in increasing order: pointers only advance
                 i = ob[r]
                 th = np.float64(pb[i])
@@ -167,10 +190,12 @@ if _nb is not None:
             loss[b] = tot / n_t
 
 
-def _fast_numba(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: float):
+def _fast_numba(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: float,
+                target_sorted: bool = False, pred_order: torch.Tensor | None = None):
     p = pred.detach().contiguous().numpy()
-    ts = np.sort(target.detach().numpy(), axis=1)
-    order = np.argsort(p, axis=1)
+    t = target.detach().contiguous().numpy()
+    ts = t if target_sorted else np.sort(t, axis=1)
+    order = np.argsort(p, axis=1) if pred_order is None else pred_order.contiguous().numpy()
     m, n = p.shape
     loss = np.empty(m, dtype=np.float64)
     grad = np.empty((m, n), dtype=np.float64)
@@ -182,40 +207,56 @@ class _QuantileHuber(torch.autograd.Function):
     """Exact value and d/d pred of the quantile Huber loss without the pairwise tensor."""
 
     @staticmethod
-    def forward(ctx, pred, target, taus, kappa, backend):
-        if backend == "numba":
-            val, grad = _fast_numba(pred, target, taus, kappa)
+    def forward(ctx, pred, target, taus, kappa, backend, target_sorted, pred_order, weights):
+        fn = _fast_numba if backend == "numba" else _fast_torch
+        val, grad = fn(pred, target, taus, kappa, target_sorted, pred_order)
+        if weights is None:
+            w = torch.full_like(val, 1.0 / pred.shape[0])
         else:
-            val, grad = _fast_torch(pred, target, taus, kappa)
-        m = pred.shape[0]
-        ctx.save_for_backward((grad / m).to(pred.dtype))
-        return val.mean().to(pred.dtype)
+            w = weights.detach().to(val.device, torch.float64)
+            w = w / w.sum()
+        ctx.save_for_backward((grad * w.unsqueeze(1).to(grad.device)).to(pred.dtype))
+        return (val * w.to(val.device)).sum().to(pred.dtype)
 
     @staticmethod
     def backward(ctx, grad_out):
         (g,) = ctx.saved_tensors
-        return g * grad_out, None, None, None, None
+        return g * grad_out, None, None, None, None, None, None, None
 
 
 BACKENDS = ("auto", "numba", "torch", "naive")
 
 
 def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor,
-                        kappa: float = 1.0, backend: str = "auto") -> torch.Tensor:
+                        kappa: float = 1.0, backend: str = "auto", *,
+                        target_sorted: bool = False,
+                        pred_order: torch.Tensor | None = None,
+                        sample_weights: torch.Tensor | None = None) -> torch.Tensor:
     """Quantile Huber loss of Sec. 3.1.2 / Alg. 1 ("sum over i, mean over j", batch mean).
 
     ``pred`` (M, N) requires grad; ``target`` (M, N') is a constant; ``taus`` (N,) the
     levels tau_hat_i. ``backend``: ``auto`` (numba on CPU, torch elsewhere), ``numba``,
     ``torch`` or ``naive`` (the pairwise reference). All give the same value and gradient up
     to floating-point rounding.
+
+    Callers that already know the order may skip the sorts: ``target_sorted=True`` promises
+    each target row is ascending; ``pred_order`` (M, N) int64 is an argsort of each ``pred``
+    row (numba backend). A learner whose rows come from a small table sorts the table once
+    instead of every sample (see ``QuantileAgent``). Wrong promises give wrong values.
+    ``sample_weights`` (M,) turn the batch mean into sum_b w_b loss_b / sum_b w_b: a batch in
+    which identical samples are merged into one row weighted by their count has exactly the
+    loss and gradient of the full batch.
     """
     require(backend in BACKENDS, f"unknown loss backend {backend!r}; choose from {BACKENDS}")
     _check(pred, target, taus, kappa)
+    if sample_weights is not None:
+        require(sample_weights.shape == (pred.shape[0],), "sample_weights must have shape (M,)")
     if backend == "naive":
-        return quantile_huber_loss_naive(pred, target, taus, kappa)
+        return quantile_huber_loss_naive(pred, target, taus, kappa, sample_weights)
     if backend == "auto":
         backend = "numba" if (pred.device.type == "cpu" and _nb is not None) else "torch"
     if backend == "numba":
         require(_nb is not None, "the numba backend needs numba: pip install numba")
         require(pred.device.type == "cpu", "the numba backend runs on CPU tensors only")
-    return _QuantileHuber.apply(pred, target, taus, float(kappa), backend)
+    return _QuantileHuber.apply(pred, target, taus, float(kappa), backend, target_sorted,
+                                pred_order, sample_weights)

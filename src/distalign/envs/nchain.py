@@ -553,7 +553,12 @@ class GaussianMixture:
 
         One component: mu + sigma Phi^-1(u). A mixture's quantile lies between the smallest
         and the largest component quantile at the same level (F is a weighted average of the
-        component cdfs), which brackets a vectorised bisection on F run to float resolution.
+        component cdfs), which brackets a vectorised bisection run to float resolution. Where
+        |F(x) - u| < 1e-12 (so that rounding might get its sign wrong) the bisection decides
+        the sign with :func:`_cdf_minus_level_negative` instead of comparing a rounded F(x)
+        with u: between far-apart modes F is flat to within 1e-300 of a weight sum, and a
+        plain comparison would return any point of the gap (e.g. 4.7 instead of 9 for the
+        median of 1/2 N(5, 0.1^2) + 1/2 N(13, 0.1^2)).
         """
         u0 = np.asarray(u, dtype=np.float64)
         require(bool(np.all((u0 >= 0) & (u0 <= 1))), "quantile levels must lie in [0, 1]")
@@ -572,7 +577,11 @@ class GaussianMixture:
             mid = 0.5 * (lo_i + hi_i)
             if not np.any((mid > lo_i) & (mid < hi_i)):
                 break  # every bracket is down to adjacent floats: float resolution
-            below = (w * special.ndtr((mid[..., None] - m) / s)).sum(-1) < u_i
+            diff = (w * special.ndtr((mid[..., None] - m) / s)).sum(-1) - u_i
+            below = diff < 0
+            close = np.abs(diff) < 1e-12  # rounding could decide these: settle them exactly
+            if close.any():
+                below[close] = _cdf_minus_level_negative(mid[close], u_i[close], w, m, s)
             lo_i = np.where(below, mid, lo_i)
             hi_i = np.where(below, hi_i, mid)
         out[inner] = 0.5 * (lo_i + hi_i)
@@ -585,6 +594,32 @@ class GaussianMixture:
         return GaussianMixture(
             self.weights, tuple(c * m for m in self.means), tuple(abs(c) * s for s in self.stds)
         )
+
+
+def _cdf_minus_level_negative(
+    x: np.ndarray, u: np.ndarray, w: np.ndarray, m: np.ndarray, s: np.ndarray
+) -> np.ndarray:
+    """F(x) < u for the mixture (w, m, s), decided without cancellation.
+
+    With z_k = (x - mu_k) / sigma_k, F(x) - u = c + sum_{z_k <= 0} w_k Phi(z_k)
+    - sum_{z_k > 0} w_k Phi(-z_k), where c = sum_{z_k > 0} w_k - u is a difference of
+    O(1) numbers and every other term is a lower tail probability, which log_ndtr gives with
+    full relative accuracy (no underflow even 40 standard deviations out). Comparing the
+    positive and the negative parts in log space then settles the sign even where F(x)
+    rounds to u.
+    """
+    z = (x[..., None] - m) / s
+    pos = z > 0
+    c = (w * pos).sum(-1) - u
+    with np.errstate(divide="ignore"):
+        log_tail = np.log(w) + special.log_ndtr(np.where(pos, -z, z))
+        log_plus = np.logaddexp(
+            np.log(np.maximum(c, 0.0)), np.logaddexp.reduce(np.where(pos, -np.inf, log_tail), -1)
+        )
+        log_minus = np.logaddexp(
+            np.log(np.maximum(-c, 0.0)), np.logaddexp.reduce(np.where(pos, log_tail, -np.inf), -1)
+        )
+    return log_plus < log_minus
 
 
 def end_reward_law(spec: NChainSpec, state: int) -> GaussianMixture:

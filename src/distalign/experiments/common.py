@@ -62,7 +62,9 @@ def save_part(path: Path, digest: str, data: dict[str, np.ndarray]) -> None:
 
 
 def _init_worker() -> None:
-    """One thread per worker: the workers, not the ops, use the cores."""
+    """One thread per worker: the workers, not the ops, use the cores. The learners' tensors
+    are small; torch's OpenMP threads then spend more time spin-waiting than computing (a
+    2-thread N-Chain batch ran ~30x slower than a 1-thread one on a busy 2-core machine)."""
     import torch
 
     torch.set_num_threads(1)
@@ -91,6 +93,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
             results[job.key] = data
     bar = Progress(len(jobs), f"{label} (jobs)", enabled=progress, done=len(results), every=1)
     if workers <= 1 or len(todo) <= 1:
+        _init_worker()
         for job in todo:
             data = job.fn(**job.kwargs)
             save_part(_part_path(out, job), job.digest(), data)

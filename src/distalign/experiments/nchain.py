@@ -24,8 +24,15 @@ from pathlib import Path
 import numpy as np
 
 from distalign.distributional.config import AgentConfig
-from distalign.envs.nchain import (LEFT, REWARD_SETTINGS, START_STATE, NChainSpec,
-                                   optimal_actions, return_law, w2_quantiles_to_law)
+from distalign.envs.nchain import (
+    LEFT,
+    REWARD_SETTINGS,
+    START_STATE,
+    NChainSpec,
+    optimal_actions,
+    return_law,
+    w2_quantiles_to_law,
+)
 from distalign.errors import require
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
@@ -144,7 +151,7 @@ def _table(results: dict, algos, settings) -> str:
         per = results["algorithms"][algo]["settings"]
         cells = [f"{per[c]['mean']:.0f} ± {per[c]['std']:.0f}" for c in cols]
         lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
-    lines.append(f"| Oracle | " + " | ".join(str(results["oracle_count"]) for _ in cols) + " |")
+    lines.append("| Oracle | " + " | ".join(str(results["oracle_count"]) for _ in cols) + " |")
     reported = [REPORTED_TABLE_3_1.get(a) for a in algos]
     if all(r is not None for r in reported) and len(settings) == 8:
         lines += ["", "Reported in the dissertation (Table 3.1), for comparison:", "",
@@ -293,7 +300,7 @@ def run_sensitivity(preset: str, out: Path, quiet: bool = False,
     for algo in SENS_ALGOS:
         vals = results["algorithms"][algo]["w2_mean"]
         lines.append(f"| {LABELS[algo]} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
-    lines.append(f"| QR-DQN (reference) | " + " | ".join(f"{wq.mean():.3f}" for _ in grid) + " |")
+    lines.append("| QR-DQN (reference) | " + " | ".join(f"{wq.mean():.3f}" for _ in grid) + " |")
     results["table_md"] = "\n".join(lines) + "\n"
     write_text(out / "table.md", results["table_md"])
     _sens_plot(results, grid, out)

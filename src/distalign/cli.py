@@ -1,0 +1,235 @@
+"""The ``distalign`` command.
+
+``train`` runs one learner on one environment; ``reproduce`` runs a study of the dissertation;
+``list`` shows what exists. The ``train`` options are generated from ``AgentConfig``'s fields
+(their help texts are the field docs), so the CLI and the library cannot drift apart.
+
+User errors (unknown names, out-of-range values, bad files) print one line on stderr and exit
+with status 2; a traceback means a bug in distalign.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+import typing
+from pathlib import Path
+
+from distalign import __version__
+from distalign.errors import UserError, require
+
+STUDIES = {
+    "nchain": "Table 3.1, Fig. 3.5, Fig. 3.6: N-Chain optimal-action counts and densities",
+    "nchain-sensitivity": "Fig. 3.7: W2 to the ground truth over the c / Delta_0 grid",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message and exit status 2."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"distalign: error: {message} (see {self.prog} --help)\n")
+
+
+def _field_type(f: dataclasses.Field):
+    t = f.type if not isinstance(f.type, str) else f.type
+    if "tuple" in str(t):
+        def parse_tuple(s: str) -> tuple[int, ...]:
+            try:
+                return tuple(int(x) for x in s.split(",") if x.strip())
+            except ValueError:
+                raise argparse.ArgumentTypeError(
+                    f"expected comma-separated ints, got {s!r}") from None
+        return parse_tuple
+    return {"int": int, "float": float, "str": str}.get(str(t), str)
+
+
+def _add_agent_options(p: argparse.ArgumentParser) -> None:
+    from distalign.distributional.config import AgentConfig
+
+    g = p.add_argument_group("learner hyperparameters (default: the preset, then Table A.1)")
+    for f in dataclasses.fields(AgentConfig):
+        if f.name == "algo":
+            continue
+        default = f.default
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        g.add_argument(f"--{f.name.replace('_', '-')}", dest=f"cfg_{f.name}", default=None,
+                       type=_field_type(f), metavar=f.name.upper(),
+                       help=f"{f.metadata.get('help', '')} (default {shown})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from distalign.distributional.config import ALGORITHMS, PRESETS
+
+    parser = _Parser(prog="distalign", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"distalign {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    t = sub.add_parser("train", help="train one learner on one environment",
+                       description="Train one run and write config.json, metrics.csv, "
+                                   "results.json and table.md into --out.")
+    t.add_argument("--algo", required=True, help="algorithm: " + ", ".join(ALGORITHMS))
+    t.add_argument("--env", required=True,
+                   help="'nchain' or any registered gymnasium id with a discrete action space")
+    t.add_argument("--steps", type=int, required=True, help="agent steps to train")
+    t.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    t.add_argument("--out", type=Path, required=True, help="output directory")
+    t.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                   help="hyperparameter preset (Table A.1 column); default: nchain for the "
+                        "N-Chain, none (the N-Chain column) otherwise")
+    t.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="environment keyword argument, VALUE parsed as JSON "
+                        "(e.g. right_modes=[8,10]); repeatable")
+    t.add_argument("--eval-interval", type=int, default=0,
+                   help="agent steps between evaluation rounds (0: only at the end)")
+    t.add_argument("--eval-episodes", type=int, default=10,
+                   help="episodes per evaluation round, epsilon_eval-greedy (default 10)")
+    t.add_argument("--checkpoint-interval", type=int, default=0,
+                   help="save a resumable checkpoint every this many steps (0: never); a "
+                        "rerun with the same --out resumes from it")
+    t.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (default 1: the models are small and extra "
+                        "threads mostly spin; raise it for big networks)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_agent_options(t)
+
+    r = sub.add_parser("reproduce", help="reproduce a study of the dissertation",
+                       description="Studies: " + "; ".join(f"{k}: {v}"
+                                                            for k, v in STUDIES.items()))
+    r.add_argument("study", help="study name: " + ", ".join(STUDIES))
+    r.add_argument("--preset", default="quick",
+                   help="smoke (seconds), quick (minutes on 2 cores) or paper (default quick)")
+    r.add_argument("--out", type=Path, required=True, help="output directory")
+    r.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: min(2, CPU count))")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    sub.add_parser("list", help="list algorithms, studies and presets")
+    return parser
+
+
+def _parse_env_args(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        require("=" in item, f"--env-arg expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from distalign.distributional.config import PRESETS, AgentConfig
+    from distalign.distributional.trainer import evaluate, train
+    from distalign.envs.make import NCHAIN_NAMES
+    from distalign.io import read_json, write_config, write_csv, write_json, write_text
+
+    require(args.steps >= 1, f"--steps must be >= 1, got {args.steps}")
+    require(args.threads >= 1, f"--threads must be >= 1, got {args.threads}")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    require(args.eval_episodes >= 1, "--eval-episodes must be >= 1")
+    require(args.eval_interval >= 0 and args.checkpoint_interval >= 0,
+            "--eval-interval and --checkpoint-interval must be >= 0")
+    preset = args.preset or "nchain"
+    values = dict(PRESETS[preset])
+    for key, value in vars(args).items():
+        if key.startswith("cfg_") and value is not None:
+            values[key[4:]] = value
+    cfg = AgentConfig(algo=args.algo, **values)
+    env_kwargs = _parse_env_args(args.env_arg)
+    if args.env in NCHAIN_NAMES and "right_modes" in env_kwargs:
+        env_kwargs["right_modes"] = tuple(env_kwargs["right_modes"])
+    out: Path = args.out
+    record = {"command": "train", "algo": args.algo, "env": args.env, "steps": args.steps,
+              "seed": args.seed, "preset": preset, "env_kwargs": env_kwargs,
+              "agent": cfg.to_dict()}
+    ckpt = out / "checkpoint.pt" if args.checkpoint_interval else None
+    if ckpt is not None and ckpt.exists():
+        prev = read_json(out / "config.json") if (out / "config.json").exists() else {}
+        same = {k: prev.get(k) for k in record} == json.loads(json.dumps(record))
+        require(same, f"{out} holds a checkpoint of a different run; use another --out")
+    write_config(out, record)
+    t0 = time.perf_counter()
+    agent, log = train([cfg], args.env, [args.seed], args.steps, [env_kwargs],
+                       eval_interval=args.eval_interval, eval_episodes=args.eval_episodes,
+                       progress=not args.quiet, label=f"{args.algo} on {args.env}",
+                       checkpoint=ckpt, checkpoint_interval=args.checkpoint_interval)
+    wall = time.perf_counter() - t0
+    final = log.evals[-1][1][0] if log.evals else float(
+        evaluate(agent, args.env, [args.seed + 10_000], [env_kwargs], args.eval_episodes)[0])
+    rows = [{"step": s, "loss": v} for s, v in log.losses]
+    rows += [{"step": s, "episode_return": ret} for s, ret in log.episodes[0]]
+    rows += [{"step": s, "eval_return": v[0]} for s, v in log.evals]
+    rows.sort(key=lambda r: r["step"])
+    write_csv(out / "metrics.csv", rows, ["step", "loss", "episode_return", "eval_return"])
+    returns = [ret for _, ret in log.episodes[0]]
+    results = {"algo": args.algo, "env": args.env, "steps": args.steps, "seed": args.seed,
+               "final_eval_return": final, "eval_episodes": args.eval_episodes,
+               "best_eval_return": max([v[0] for _, v in log.evals], default=final),
+               "train_episodes": len(returns),
+               "last10_train_return": sum(returns[-10:]) / max(1, len(returns[-10:])),
+               "wall_seconds": wall, "agent_steps_per_second": args.steps / max(log.seconds,
+                                                                                 1e-9)}
+    write_json(out / "results.json", results)
+    table = ("| algo | env | steps | final eval return | best eval return | steps/s |\n"
+             "|---|---|---|---|---|---|\n"
+             f"| {args.algo} | {args.env} | {args.steps} | {final:.2f} | "
+             f"{results['best_eval_return']:.2f} | {results['agent_steps_per_second']:.0f} |\n")
+    write_text(out / "table.md", table)
+    print(table, end="")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    require(args.study in STUDIES,
+            f"unknown study {args.study!r}; choose from {', '.join(STUDIES)}")
+    require(args.workers is None or args.workers >= 1, "--workers must be >= 1")
+    from distalign.experiments import nchain
+
+    fn = {"nchain": nchain.run_nchain, "nchain-sensitivity": nchain.run_sensitivity}[args.study]
+    t0 = time.perf_counter()
+    results = fn(args.preset, args.out, quiet=args.quiet, workers=args.workers)
+    print(results["table_md"], end="")
+    print(f"\nwrote {args.out}/ (results.json, table.md, metrics.csv, config.json, PNGs) "
+          f"in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def cmd_list(_: argparse.Namespace) -> int:
+    from distalign.distributional.config import ALGORITHMS, PRESETS
+    from distalign.experiments import nchain
+
+    print("algorithms:")
+    for name, a in ALGORITHMS.items():
+        print(f"  {name:16s} {a.summary}")
+    print("studies (distalign reproduce STUDY --preset P):")
+    for name, text in STUDIES.items():
+        print(f"  {name:19s} {text}; presets: {', '.join(nchain.PRESETS)}")
+    print("train presets (--preset): " + ", ".join(PRESETS))
+    print("environments: nchain, or any gymnasium id with a discrete action space")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return {"train": cmd_train, "reproduce": cmd_reproduce, "list": cmd_list}[args.command](
+            args)
+    except UserError as e:
+        print(f"distalign: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("distalign: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
