@@ -82,6 +82,8 @@ class QuantileAgent:
         self.delta0 = torch.tensor([cfg.delta0 for cfg in configs], dtype=torch.float64)
         mix = np.random.SeedSequence([int(s) for s in seeds]).generate_state(1)[0]
         self.gen = torch.Generator().manual_seed(int(mix))
+        # Evaluation draws from its own stream, so evaluating never changes training.
+        self.eval_gen = torch.Generator().manual_seed(int(mix) + 1)
         self.replay = RunReplay(self.n_runs, max(1, min(base.memory_size, capacity)), obs_shape,
                                 self.discrete_obs, self.device)
         # Finite observation spaces no larger than a minibatch: evaluate the network once on
@@ -161,9 +163,9 @@ class QuantileAgent:
         if kind == "greedy":
             return C.quantile_mean(q)
         if kind in ("dltv", "pdltv"):
-            coef = draw["coef"].to(q.dtype).view(-1, 1, 1)
+            coef = draw["coef"].to(q.device, q.dtype).view(-1, 1, 1)
             return C.quantile_mean(q) + coef * torch.sqrt(C.left_truncated_variance(q))
-        xi = draw["xi"].to(q.dtype).unsqueeze(1)  # (R, 1, N): one xi per run, every state
+        xi = draw["xi"].to(q.device, q.dtype).unsqueeze(1)  # (R, 1, N): one xi per run
         return C.perturbed_mean(q, xi)
 
     def epsilon(self, t: int) -> float:
@@ -191,14 +193,17 @@ class QuantileAgent:
         """Evaluation actions: greedy on the mean with epsilon_eval (Table A.1)."""
         q = self.quantiles(self.net, self.to_tensor(obs))
         actions = C.quantile_mean(q).argmax(dim=-1).squeeze(1).cpu()
-        return self._epsilon_mix(actions, self.cfg.eps_eval if epsilon is None else epsilon).numpy()
+        eps = self.cfg.eps_eval if epsilon is None else epsilon
+        return self._epsilon_mix(actions, eps, self.eval_gen).numpy()
 
-    def _epsilon_mix(self, actions: torch.Tensor, eps: float) -> torch.Tensor:
+    def _epsilon_mix(self, actions: torch.Tensor, eps: float,
+                     gen: torch.Generator | None = None) -> torch.Tensor:
         if eps <= 0:
             return actions
+        gen = self.gen if gen is None else gen
         r = actions.shape[0]
-        explore = torch.rand(r, generator=self.gen) < eps
-        random = torch.randint(0, self.n_actions, (r,), generator=self.gen)
+        explore = torch.rand(r, generator=gen) < eps
+        random = torch.randint(0, self.n_actions, (r,), generator=gen)
         return torch.where(explore, random, actions)
 
     # ----------------------------------------------------------------------------- learning
@@ -288,7 +293,8 @@ class QuantileAgent:
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "target": self.target_net.state_dict(),
                 "opt": self.opt.state_dict(), "replay": self.replay.state_dict(),
-                "gen": self.gen.get_state(), "t": torch.tensor(self.t),
+                "gen": self.gen.get_state(), "eval_gen": self.eval_gen.get_state(),
+                "t": torch.tensor(self.t),
                 "updates": torch.tensor(self.updates)}
 
     def load_state_dict(self, sd: dict) -> None:
@@ -297,5 +303,6 @@ class QuantileAgent:
         self.opt.load_state_dict(sd["opt"])
         self.replay.load_state_dict(sd["replay"])
         self.gen.set_state(sd["gen"])
+        self.eval_gen.set_state(sd["eval_gen"])
         self.t = int(sd["t"])
         self.updates = int(sd["updates"])

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import torch
 
+from distalign.errors import require
+
 
 class RunReplay:
     def __init__(self, n_runs: int, capacity: int, obs_shape: tuple[int, ...], discrete_obs: bool,
@@ -57,7 +59,16 @@ class RunReplay:
             "pos": torch.tensor(self.pos), "size": torch.tensor(self.size)}
 
     def load_state_dict(self, sd: dict) -> None:
+        """Restore, possibly into a larger buffer (a resumed run asked for more steps): the
+        saved transitions go to the same slots, which is exact while the saved buffer had not
+        wrapped around."""
+        old_cap = sd["actions"].shape[1]
+        pos, size = int(sd["pos"]), int(sd["size"])
+        require(old_cap <= self.capacity, f"checkpoint replay holds {old_cap} slots, more than "
+                f"this run's capacity {self.capacity}")
+        require(old_cap == self.capacity or size < old_cap or pos == 0,
+                "cannot grow a replay buffer that has wrapped around; resume with the same steps")
         for k in ("obs", "next_obs", "actions", "rewards", "terminated"):
-            getattr(self, k).copy_(sd[k])
-        self.pos = int(sd["pos"])
-        self.size = int(sd["size"])
+            getattr(self, k)[:, :old_cap].copy_(sd[k])
+        self.size = size
+        self.pos = size % self.capacity if old_cap != self.capacity else pos

@@ -146,9 +146,13 @@ def _save(path: Path, agent: QuantileAgent, log: TrainLog) -> None:
 def _load(path: Path, agent: QuantileAgent, log: TrainLog) -> None:
     payload = torch.load(path, weights_only=True, map_location=agent.device)
     agent.load_state_dict(payload["agent"])
-    log.actions[:] = payload["actions"].numpy()
+    saved = payload["actions"].shape[0]
+    require(agent.t <= log.actions.shape[0], f"the checkpoint is at step {agent.t}, beyond the "
+            f"{log.actions.shape[0]} steps asked for")
+    n = min(saved, log.actions.shape[0])
+    log.actions[:n] = payload["actions"].numpy()[:n]
     if log.states is not None and payload["states"] is not None:
-        log.states[:] = payload["states"].numpy()
+        log.states[:n] = payload["states"].numpy()[:n]
     log.episodes = [[(int(a), float(b)) for a, b in e.tolist()] for e in payload["episodes"]]
     log.losses = [(int(a), float(b)) for a, b in payload["losses"].reshape(-1, 2).tolist()]
     log.seconds = float(payload["seconds"])
