@@ -91,6 +91,7 @@ class QuantileAgent:
         self._eye = None
         if self.discrete_obs and in_dim <= base.batch_size:
             self._eye = torch.eye(in_dim, device=self.device).expand(self.n_runs, -1, -1)
+        self._target_cache: list | None = None
         self.t = 0
         self.updates = 0
         self._draw: dict = {}
@@ -104,10 +105,6 @@ class QuantileAgent:
 
     def quantiles(self, net: BatchedQuantileMLP, obs: torch.Tensor) -> torch.Tensor:
         """Quantile locations (R, K, A, N) at observations ``obs`` (R, K, ...)."""
-        if self._eye is not None:
-            table = net(self._eye)  # (R, S, A, N)
-            idx = obs[..., None, None].expand(-1, -1, self.n_actions, table.shape[-1])
-            return table.gather(1, idx)
         return net(self._as_input(obs))
 
     def _rows(self, net: BatchedQuantileMLP, obs: torch.Tensor, actions: torch.Tensor | None,
@@ -117,13 +114,11 @@ class QuantileAgent:
         if self._eye is not None:
             # Score and index the per-state table directly: the (R, K, A, N) tensor of all
             # actions at every sampled state is never built, nor its gradient.
-            table = net(self._eye)  # (R, S, A, N)
+            table, sorted_flat = self._table(net, sort)
             r, s, a, n = table.shape
             if actions is None:
                 actions = self.scores(table, draw, criterion).argmax(dim=-1).gather(1, obs)
-            flat = table.reshape(r, s * a, n)
-            if sort:
-                flat = _sort_last(flat)
+            flat = sorted_flat if sort else table.reshape(r, s * a, n)
             idx = (obs * a + actions).unsqueeze(-1).expand(-1, -1, n)
             return flat.gather(1, idx), actions
         q = net(self._as_input(obs))
@@ -132,6 +127,31 @@ class QuantileAgent:
         n = q.shape[-1]
         rows = q.gather(2, actions[..., None, None].expand(-1, -1, 1, n)).squeeze(2)
         return rows, actions
+
+    def _table(self, net: BatchedQuantileMLP, sort: bool = False):
+        """Per-state output table (R, S, A, N) and, if asked, its rows sorted (R, S*A, N).
+
+        The target network only changes at a sync, so its table (and sorted table) is cached
+        until then: one pass over its weights every ``target_update_interval`` steps.
+        """
+        if net is self.target_net:
+            if self._target_cache is None:
+                self._target_cache = [net(self._eye), None]
+            table = self._target_cache[0]
+            if sort and self._target_cache[1] is None:
+                r, s, a, n = table.shape
+                self._target_cache[1] = _sort_last(table.reshape(r, s * a, n))
+            return table, self._target_cache[1]
+        table = net(self._eye)
+        if not sort:
+            return table, None
+        r, s, a, n = table.shape
+        return table, _sort_last(table.detach().reshape(r, s * a, n))
+
+    def sync_target(self) -> None:
+        """theta^- <- theta (every ``target_update_interval`` agent steps)."""
+        self.target_net.load_state_dict(self.net.state_dict())
+        self._target_cache = None
 
     def to_tensor(self, obs) -> torch.Tensor:
         """Observations of R runs (numpy) -> tensor (R, 1, ...)."""
@@ -221,7 +241,7 @@ class QuantileAgent:
         if self.t > cfg.start_steps and self.t % cfg.update_interval == 0:
             self.update()
         if self.t % cfg.target_update_interval == 0:
-            self.target_net.load_state_dict(self.net.state_dict())
+            self.sync_target()
 
     def target_quantiles(self, rewards, next_obs, terminated, sort: bool = False):
         """T theta_j = r + gamma (1 - done) theta_j^-(s', a*) (Alg. 1 / 2), shape (R, B, N).
@@ -300,6 +320,7 @@ class QuantileAgent:
     def load_state_dict(self, sd: dict) -> None:
         self.net.load_state_dict(sd["net"])
         self.target_net.load_state_dict(sd["target"])
+        self._target_cache = None
         self.opt.load_state_dict(sd["opt"])
         self.replay.load_state_dict(sd["replay"])
         self.gen.set_state(sd["gen"])
