@@ -35,8 +35,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _field_type(f: dataclasses.Field):
-    t = f.type if not isinstance(f.type, str) else f.type
-    if "tuple" in str(t):
+    """argparse type of an ``AgentConfig`` field (annotations are strings under
+    ``from __future__ import annotations``)."""
+    t = str(f.type)
+    if "tuple" in t:
         def parse_tuple(s: str) -> tuple[int, ...]:
             try:
                 return tuple(int(x) for x in s.split(",") if x.strip())
@@ -44,7 +46,7 @@ def _field_type(f: dataclasses.Field):
                 raise argparse.ArgumentTypeError(
                     f"expected comma-separated ints, got {s!r}") from None
         return parse_tuple
-    return {"int": int, "float": float, "str": str}.get(str(t), str)
+    return {"int": int, "float": float, "str": str}.get(t, str)
 
 
 def _add_agent_options(p: argparse.ArgumentParser) -> None:

@@ -54,6 +54,9 @@ def _argsort_last(x: torch.Tensor) -> torch.Tensor:
     return torch.argsort(x, dim=-1)
 
 
+DIRICHLET_CHUNK = 256  # PQR perturbation draws made at once (see _next_dirichlet)
+
+
 class QuantileAgent:
     """R synchronous, independent quantile learners sharing one set of tensor ops."""
 
@@ -92,6 +95,8 @@ class QuantileAgent:
         if self.discrete_obs and in_dim <= base.batch_size:
             self._eye = torch.eye(in_dim, device=self.device).expand(self.n_runs, -1, -1)
         self._target_cache: list | None = None
+        self._dirichlet = torch.empty(0)
+        self._dirichlet_pos = 0
         self.t = 0
         self.updates = 0
         self._draw: dict = {}
@@ -173,9 +178,21 @@ class QuantileAgent:
             if self.algo.sampler == "opt":
                 x = C.opt_direction(n, (self.n_runs,))
             else:
-                x = C.sample_dirichlet(self.gen, self.cfg.beta, n, (self.n_runs,))
+                x = self._next_dirichlet(n)
             return {"xi": C.pqr_perturbation(x, delta), "delta": delta}
         return {}
+
+    def _next_dirichlet(self, n: int) -> torch.Tensor:
+        """x_t ~ Dir(beta 1^N) per run. Drawn in chunks of steps (one vectorised call per
+        chunk instead of a handful of small ops per step); the draws are the same i.i.d.
+        sequence in law, and reproducible from the seed."""
+        if self._dirichlet_pos >= len(self._dirichlet):
+            self._dirichlet = C.sample_dirichlet(self.gen, self.cfg.beta, n,
+                                                 (DIRICHLET_CHUNK, self.n_runs))
+            self._dirichlet_pos = 0
+        x = self._dirichlet[self._dirichlet_pos]
+        self._dirichlet_pos += 1
+        return x
 
     def scores(self, q: torch.Tensor, draw: dict, criterion: str | None = None) -> torch.Tensor:
         """Action scores (R, K, A) of quantiles ``q`` (R, K, A, N) under a criterion."""
@@ -314,6 +331,7 @@ class QuantileAgent:
         return {"net": self.net.state_dict(), "target": self.target_net.state_dict(),
                 "opt": self.opt.state_dict(), "replay": self.replay.state_dict(),
                 "gen": self.gen.get_state(), "eval_gen": self.eval_gen.get_state(),
+                "dirichlet": self._dirichlet, "dirichlet_pos": torch.tensor(self._dirichlet_pos),
                 "t": torch.tensor(self.t),
                 "updates": torch.tensor(self.updates)}
 
@@ -325,5 +343,7 @@ class QuantileAgent:
         self.replay.load_state_dict(sd["replay"])
         self.gen.set_state(sd["gen"])
         self.eval_gen.set_state(sd["eval_gen"])
+        self._dirichlet = sd["dirichlet"]
+        self._dirichlet_pos = int(sd["dirichlet_pos"])
         self.t = int(sd["t"])
         self.updates = int(sd["updates"])
