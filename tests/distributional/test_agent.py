@@ -561,3 +561,18 @@ def test_qrdqn_learns_nchain():
     # by the end the greedy (epsilon 0.01) runs mostly walk left: short episodes
     last = [ret for s, ret in log.episodes[0] if s > 2000]
     assert np.mean(last) > 9.0
+
+
+def test_target_table_cache_follows_in_place_changes():
+    """The cached target table must not go stale when the target network changes in place."""
+    from gymnasium import spaces
+
+    cfg = AgentConfig(algo="qrdqn", n_quantiles=4, batch_size=8, start_steps=0)
+    ag = QuantileAgent([cfg], spaces.Discrete(3), 2, [0], capacity=10)
+    obs = torch.tensor([[0, 1, 2]])
+    before, _ = ag.target_quantiles(torch.zeros(1, 3), obs, torch.zeros(1, 3))
+    with torch.no_grad():
+        for p in ag.target_net.parameters():
+            p.add_(1.0)
+    after, _ = ag.target_quantiles(torch.zeros(1, 3), obs, torch.zeros(1, 3))
+    assert not torch.allclose(before, after)

@@ -140,8 +140,11 @@ class QuantileAgent:
         until then: one pass over its weights every ``target_update_interval`` steps.
         """
         if net is self.target_net:
-            if self._target_cache is None:
-                self._target_cache = [net(self._eye), None]
+            # Keyed on the parameters' version counters: any in-place change of the target
+            # network (a sync, load_state_dict, a user's edit) invalidates the cache.
+            version = tuple(p._version for p in net.parameters())
+            if self._target_cache is None or self._target_cache[2] != version:
+                self._target_cache = [net(self._eye), None, version]
             table = self._target_cache[0]
             if sort and self._target_cache[1] is None:
                 r, s, a, n = table.shape

@@ -36,6 +36,24 @@ class TrainLog:
     seconds: float = 0.0
 
 
+TRIM_EVERY = 5000
+
+
+def trim_heap() -> None:
+    """Return freed heap pages to the OS (glibc ``malloc_trim``; a no-op elsewhere).
+
+    The per-step mix of small numpy and torch temporaries fragments glibc's heap: a
+    LunarLander-setting run grew ~10 MiB per 1,000 steps without a leak, and ``malloc_trim``
+    brought most of it back, so long runs trim periodically.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _reset_seeds(env, seeds: Sequence[int], offset: int):
     """Per-run seeds for gymnasium's vectorisers; our own vector envs were seeded at creation."""
     if isinstance(env, gym.vector.SyncVectorEnv):
@@ -125,6 +143,8 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
         if checkpoint is not None and checkpoint_interval and t % checkpoint_interval == 0:
             log.seconds = time.perf_counter() - start
             _save(checkpoint, agent, log)
+        if t % TRIM_EVERY == 0:
+            trim_heap()
         bar.update(t)
     bar.close()
     env.close()
