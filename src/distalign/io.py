@@ -20,7 +20,8 @@ import numpy as np
 from distalign import __version__
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary sibling, fsync, then rename over ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -34,10 +35,6 @@ def _atomic_bytes(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-
-
-def write_bytes(path: Path, data: bytes) -> None:
-    _atomic_bytes(path, data)
 
 
 def _jsonable(x):
@@ -57,11 +54,11 @@ def _jsonable(x):
 
 
 def write_json(path: Path, obj) -> None:
-    _atomic_bytes(path, (json.dumps(_jsonable(obj), indent=2) + "\n").encode())
+    write_bytes(path, (json.dumps(_jsonable(obj), indent=2) + "\n").encode())
 
 
 def write_text(path: Path, text: str) -> None:
-    _atomic_bytes(path, text.encode())
+    write_bytes(path, text.encode())
 
 
 def write_csv(path: Path, rows: Iterable[Mapping], fieldnames: list[str] | None = None) -> None:
@@ -73,13 +70,13 @@ def write_csv(path: Path, rows: Iterable[Mapping], fieldnames: list[str] | None 
     w.writeheader()
     for r in rows:
         w.writerow({k: _jsonable(r.get(k, "")) for k in fieldnames})
-    _atomic_bytes(path, buf.getvalue().encode())
+    write_bytes(path, buf.getvalue().encode())
 
 
 def save_figure(fig, path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    _atomic_bytes(path, buf.getvalue())
+    write_bytes(path, buf.getvalue())
 
 
 def git_commit() -> str | None:

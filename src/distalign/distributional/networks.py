@@ -54,6 +54,3 @@ class BatchedQuantileMLP(nn.Module):
                 h = torch.relu(h)
         r, k, _ = h.shape
         return h.view(r, k, self.n_actions, self.n_quantiles)
-
-    def n_params_per_run(self) -> int:
-        return sum(p[0].numel() for p in self.parameters())
