@@ -1,0 +1,144 @@
+"""SF-LSVI against a brute-force re-solve of Alg. 3 and against LSVI-UCB; the baselines."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from distalign.envs.finite import (
+    one_hot_features,
+    optimal_values,
+    random_linear_mdp,
+    random_mdp,
+    return_moments,
+    river_swim,
+)
+from distalign.errors import UserError
+from distalign.lsvi import LSVIConfig, run_learner
+from distalign.lsvi.runner import make_learner
+from distalign.lsvi.sflsvi import SFLSVI
+
+
+def _collect(mdp, episodes, seed=0):
+    rng = np.random.default_rng(seed)
+    pi = rng.integers(0, mdp.A, size=(mdp.H, mdp.S))
+    sampler = mdp.sampler()
+    return [sampler.episode(pi, rng) for _ in range(episodes)]
+
+
+def _brute_force(mdp, phi, data, cfg, u):
+    """Alg. 3 lines 3-12 read literally: rebuild D_h^k from the raw transitions with the
+    current targets psi_n((B_r)# eta_{h+1}(s')) and re-solve every ridge regression."""
+    H, S, A, N = mdp.H, mdp.S, mdp.A, cfg.n_moments
+    Phi = phi.reshape(S * A, -1)
+    psi_next = np.zeros((S, N))  # psi_{1:N}(eta_{H+1}) = 0
+    out = np.zeros((H, S, N))
+    pis = np.zeros((H, S), dtype=int)
+    for h in reversed(range(H)):
+        X = np.array([Phi[st[h] * A + ac[h]] for st, ac, _ in data])
+        Y = np.zeros((len(data), N))
+        for i, (st, _, rw) in enumerate(data):
+            r, m = rw[h], psi_next[st[h + 1]]
+            mom = [1.0] + [m[j - 1] * H ** (j - 1) for j in range(1, N + 1)]  # E[Z'^j]
+            for n in range(1, N + 1):
+                Y[i, n - 1] = sum(math.comb(n, j) * r ** (n - j) * mom[j]
+                                  for j in range(n + 1)) / H ** (n - 1)
+        Lam = X.T @ X + cfg.lam * np.eye(X.shape[1])
+        F = Phi @ np.linalg.solve(Lam, X.T @ Y)
+        width = np.sqrt(np.einsum("nd,de,ne->n", Phi, np.linalg.inv(Lam), Phi))
+        Q = np.minimum(F[:, 0] + cfg.bonus * width, H).reshape(S, A)
+        is_max = Q >= Q.max(-1, keepdims=True) - 1e-10
+        pick = np.minimum((u[h] * is_max.sum(-1)).astype(int), is_max.sum(-1) - 1)
+        pis[h] = [np.flatnonzero(is_max[s])[pick[s]] for s in range(S)]
+        idx = np.arange(S) * A + pis[h]
+        psi_next = np.column_stack([Q[np.arange(S), pis[h]], np.minimum(F[idx, 1:], H)])
+        out[h] = psi_next
+    return pis, out
+
+
+@pytest.mark.parametrize("features", ["onehot", "own"])
+def test_sufficient_statistics_equal_a_full_resolve(features):
+    mdp = random_linear_mdp(S=5, A=2, H=4, d=3, rng=np.random.default_rng(4))
+    phi = one_hot_features(5, 2) if features == "onehot" else mdp.features
+    cfg = LSVIConfig(n_moments=3, bonus=0.7, lam=0.5, project=False)
+    data = _collect(mdp, 40)
+    agent = SFLSVI(mdp.H, mdp.S, mdp.A, phi, cfg)
+    for ep in data:
+        agent.observe(*ep)
+    u = np.random.default_rng(9).random((mdp.H, mdp.S))
+    pi = agent._backward(u=u, bonus=True)
+    pi_ref, psi_ref = _brute_force(mdp, phi, data, cfg, u)
+    assert np.array_equal(pi, pi_ref)
+    assert np.allclose(agent.last["psi_v"][:-1], psi_ref, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("make", [lambda: river_swim(S=5, H=8),
+                                  lambda: random_linear_mdp(8, 3, 5, 4, np.random.default_rng(1))])
+def test_sf_lsvi_with_one_moment_takes_lsvi_ucbs_actions(make):
+    mdp = make()
+    a = run_learner(mdp, LSVIConfig(algo="sf-lsvi", n_moments=1, bonus=2.0), 150, seed=3)
+    b = run_learner(mdp, LSVIConfig(algo="lsvi-ucb", bonus=2.0), 150, seed=3)
+    assert np.array_equal(a["actions"], b["actions"])
+    assert np.allclose(a["regret"], b["regret"])
+
+
+@pytest.mark.parametrize("cross", [True, False])
+def test_higher_moments_never_steer(cross):
+    mdp = random_mdp(S=4, A=3, H=5, rng=np.random.default_rng(2))
+    runs = [run_learner(mdp, LSVIConfig(n_moments=n, bonus=1.0, cross_term_bonus=cross),
+                        120, seed=5) for n in (1, 2, 4)]
+    for r in runs[1:]:
+        assert np.array_equal(r["actions"], runs[0]["actions"])
+    assert runs[2]["moment_vectors_checked"] > 0
+
+
+def test_moment_estimates_converge_to_the_policys_exact_moments():
+    """The regression of the normalized moments is unbiased (Lemma 4.5.3's martingale): with
+    enough data its estimate for a fixed policy approaches the exact moments."""
+    mdp = random_mdp(S=3, A=2, H=4, rng=np.random.default_rng(7), reward_atoms=3)
+    cfg = LSVIConfig(n_moments=4, lam=1e-3)
+    agent = make_learner(mdp, cfg, 0)
+    rng = np.random.default_rng(0)
+    pi = rng.integers(0, 2, size=(mdp.H, mdp.S))
+    behaviour = np.full((mdp.H, mdp.S, mdp.A), 0.5)  # covers every (s, a)
+    sampler = mdp.sampler()
+    _, Vm = return_moments(mdp, pi, 4)
+    exact = Vm[0, 0, 1:] / mdp.H ** np.arange(4)
+    errors = []
+    for k in range(1, 4001):
+        agent.observe(*sampler.episode(behaviour, rng))
+        if k in (100, 4000):
+            errors.append(np.abs(agent.policy_moments(pi)[0] - exact).max())
+    assert errors[1] < 0.02 < errors[0] * 1.5 or errors[1] < errors[0] / 3
+    assert errors[1] < 0.02
+
+
+def test_tuned_baselines_beat_random_on_a_small_mdp():
+    mdp = random_mdp(S=4, A=3, H=5, rng=np.random.default_rng(3))
+    K = 400
+    reg = {algo: run_learner(mdp, LSVIConfig(algo=algo, bonus=b), K, seed=0)["regret"].sum()
+           for algo, b in [("random", 1), ("sf-lsvi", 3.0), ("ucbvi-hoeffding", 0.003),
+                           ("ucbvi-bernstein", 0.01), ("lsvi-egreedy", 1)]}
+    for algo in ("sf-lsvi", "ucbvi-hoeffding", "ucbvi-bernstein", "lsvi-egreedy"):
+        assert reg[algo] < 0.5 * reg["random"], (algo, reg)
+    v_star = optimal_values(mdp)[1][0, 0]
+    assert reg["random"] <= K * v_star
+
+
+def test_pooled_reading_differs_on_step_dependent_dynamics():
+    mdp = random_mdp(S=4, A=2, H=5, rng=np.random.default_rng(5))
+    a = run_learner(mdp, LSVIConfig(bonus=0.5), 200, seed=1)
+    b = run_learner(mdp, LSVIConfig(bonus=0.5, pooled=True), 200, seed=1)
+    assert not np.array_equal(a["actions"], b["actions"])
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(n_moments=0), "n_moments"), (dict(lam=0.0), "lam"), (dict(lam=-1.0), "lam"),
+    (dict(bonus=-1.0), "bonus"), (dict(algo="dqn"), "unknown algorithm"),
+    (dict(epsilon=1.5), "epsilon"), (dict(delta=0.0), "delta"), (dict(features="rbf"), "features"),
+])
+def test_bad_config_is_refused(kw, match):
+    with pytest.raises(UserError, match=match):
+        LSVIConfig(**kw)
