@@ -1,7 +1,8 @@
 """The ``distalign`` command.
 
-``train`` runs one learner on one environment; ``reproduce`` runs a study of the dissertation;
-``list`` shows what exists. The ``train`` options are generated from ``AgentConfig``'s fields
+``train`` runs one chapter-3 learner on one environment; ``lsvi`` runs one chapter-4 learner on
+an exact episodic MDP; ``reproduce`` runs a study of the dissertation; ``list`` shows what
+exists. The ``train`` / ``lsvi`` options are generated from ``AgentConfig`` / ``LSVIConfig``
 (their help texts are the field docs), so the CLI and the library cannot drift apart.
 
 User errors (unknown names, out-of-range values, bad files) print one line on stderr and exit
@@ -21,10 +22,28 @@ from pathlib import Path
 from distalign import __version__
 from distalign.errors import UserError, require
 
+# study name -> (module under distalign.experiments, function, what it reproduces)
 STUDIES = {
-    "nchain": "Table 3.1, Fig. 3.5, Fig. 3.6: N-Chain optimal-action counts and densities",
-    "nchain-sensitivity": "Fig. 3.7: W2 to the ground truth over the c / Delta_0 grid",
+    "nchain": ("nchain", "run_nchain",
+               "Table 3.1, Fig. 3.5, Fig. 3.6: N-Chain optimal-action counts and densities"),
+    "nchain-sensitivity": ("nchain", "run_sensitivity",
+                           "Fig. 3.7: W2 to the ground truth over the c / Delta_0 grid"),
+    "sketch-table": ("sketch_table", "run_sketch_table",
+                     "Fig. 4.1: Bellman closedness / unbiasedness of each sketch, computed"),
+    "sflsvi-regret": ("sflsvi_regret", "run_sflsvi_regret",
+                      "Thm 4.5.5: exact regret of SF-LSVI and baselines, bonus sweep"),
+    "moment-tracking": ("moment_tracking", "run_moment_tracking",
+                        "Sec. 4.4: moment estimates vs exact moments; quantile/categorical DP; "
+                        "density reconstruction"),
 }
+
+
+def _study(name: str):
+    import importlib
+
+    module, fn, _ = STUDIES[name]
+    mod = importlib.import_module(f"distalign.experiments.{module}")
+    return getattr(mod, fn), mod.PRESETS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -46,14 +65,21 @@ def _field_type(f: dataclasses.Field):
                 raise argparse.ArgumentTypeError(
                     f"expected comma-separated ints, got {s!r}") from None
         return parse_tuple
+    if t == "bool":
+        def parse_bool(s: str) -> bool:
+            if s.lower() in ("1", "true", "yes", "on"):
+                return True
+            if s.lower() in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+        return parse_bool
     return {"int": int, "float": float, "str": str}.get(t, str)
 
 
-def _add_agent_options(p: argparse.ArgumentParser) -> None:
-    from distalign.distributional.config import AgentConfig
-
-    g = p.add_argument_group("learner hyperparameters (default: the preset, then Table A.1)")
-    for f in dataclasses.fields(AgentConfig):
+def _add_config_options(p: argparse.ArgumentParser, cls, title: str) -> None:
+    """One option per field of a config dataclass (except ``algo``), help from its metadata."""
+    g = p.add_argument_group(title)
+    for f in dataclasses.fields(cls):
         if f.name == "algo":
             continue
         default = f.default
@@ -61,6 +87,13 @@ def _add_agent_options(p: argparse.ArgumentParser) -> None:
         g.add_argument(f"--{f.name.replace('_', '-')}", dest=f"cfg_{f.name}", default=None,
                        type=_field_type(f), metavar=f.name.upper(),
                        help=f"{f.metadata.get('help', '')} (default {shown})")
+
+
+def _add_agent_options(p: argparse.ArgumentParser) -> None:
+    from distalign.distributional.config import AgentConfig
+
+    _add_config_options(p, AgentConfig,
+                        "learner hyperparameters (default: the preset, then Table A.1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -98,8 +131,28 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_agent_options(t)
 
+    from distalign.lsvi.config import ALGORITHMS as LSVI_ALGORITHMS
+    from distalign.lsvi.config import LSVIConfig
+
+    v = sub.add_parser("lsvi", help="run one chapter-4 learner on an exact episodic MDP",
+                       description="Play K episodes and write the exact regret (config.json, "
+                                   "metrics.csv, results.json, table.md) into --out.")
+    v.add_argument("--algo", required=True, help="learner: " + ", ".join(LSVI_ALGORITHMS))
+    v.add_argument("--mdp", required=True,
+                   help="riverswim, random, linear or hard-linear")
+    v.add_argument("--horizon", type=int, required=True, help="horizon H")
+    v.add_argument("--episodes", type=int, required=True, help="episodes K")
+    v.add_argument("--seed", type=int, default=0, help="interaction seed (default 0)")
+    v.add_argument("--mdp-seed", type=int, default=0,
+                   help="seed of the random MDP instance (default 0)")
+    v.add_argument("--mdp-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="generator keyword argument, VALUE parsed as JSON (e.g. S=8); "
+                        "repeatable")
+    v.add_argument("--out", type=Path, required=True, help="output directory")
+    _add_config_options(v, LSVIConfig, "learner hyperparameters")
+
     r = sub.add_parser("reproduce", help="reproduce a study of the dissertation",
-                       description="Studies: " + "; ".join(f"{k}: {v}"
+                       description="Studies: " + "; ".join(f"{k}: {v[2]}"
                                                             for k, v in STUDIES.items()))
     r.add_argument("study", help="study name: " + ", ".join(STUDIES))
     r.add_argument("--preset", default="quick",
@@ -113,10 +166,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _parse_env_args(items: list[str]) -> dict:
+def _parse_env_args(items: list[str], flag: str = "--env-arg") -> dict:
     out = {}
     for item in items:
-        require("=" in item, f"--env-arg expects KEY=VALUE, got {item!r}")
+        require("=" in item, f"{flag} expects KEY=VALUE, got {item!r}")
         key, value = item.split("=", 1)
         try:
             out[key] = json.loads(value)
@@ -189,13 +242,50 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_lsvi(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from distalign.envs.finite import make_mdp, optimal_values
+    from distalign.experiments.sflsvi_regret import loglog_slope
+    from distalign.io import write_config, write_csv, write_json, write_text
+    from distalign.lsvi import LSVIConfig, run_learner
+
+    require(args.episodes >= 1, f"--episodes must be >= 1, got {args.episodes}")
+    require(args.horizon >= 1, f"--horizon must be >= 1, got {args.horizon}")
+    overrides = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg_") and v is not None}
+    cfg = LSVIConfig(algo=args.algo, **overrides)
+    mdp_kwargs = _parse_env_args(args.mdp_arg, "--mdp-arg")
+    mdp = make_mdp(args.mdp, args.horizon, np.random.default_rng(args.mdp_seed), **mdp_kwargs)
+    out = Path(args.out)
+    write_config(out, {"command": "lsvi", "mdp": args.mdp, "horizon": args.horizon,
+                       "mdp_kwargs": mdp_kwargs, "mdp_seed": args.mdp_seed,
+                       "episodes": args.episodes, "seed": args.seed, "learner": cfg.to_dict(),
+                       "mdp_info": mdp.info})
+    r = run_learner(mdp, cfg, args.episodes, args.seed)
+    cum = np.cumsum(r["regret"])
+    write_csv(out / "metrics.csv", [{"episode": k + 1, "regret": r["regret"][k],
+                                     "cum_regret": cum[k], "return": r["return"][k]}
+                                    for k in range(args.episodes)])
+    results = {"algo": cfg.algo, "mdp": args.mdp, "episodes": args.episodes,
+               "v_star": float(optimal_values(mdp)[1][0] @ mdp.init),
+               "cum_regret": float(cum[-1]), "loglog_slope": loglog_slope(cum),
+               "seconds": r["seconds"], "episodes_per_second": args.episodes / r["seconds"],
+               **{k: v for k, v in r.items() if k.startswith("moment_vectors")}}
+    write_json(out / "results.json", results)
+    table = ("| learner | MDP | K | Reg(K) | log-log slope | episodes/s |\n"
+             "|---|---|---|---|---|---|\n"
+             f"| {cfg.algo} | {args.mdp} | {args.episodes} | {cum[-1]:.2f} | "
+             f"{results['loglog_slope']:.2f} | {results['episodes_per_second']:.0f} |\n")
+    write_text(out / "table.md", table)
+    print(table, end="")
+    return 0
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     require(args.study in STUDIES,
             f"unknown study {args.study!r}; choose from {', '.join(STUDIES)}")
     require(args.workers is None or args.workers >= 1, "--workers must be >= 1")
-    from distalign.experiments import nchain
-
-    fn = {"nchain": nchain.run_nchain, "nchain-sensitivity": nchain.run_sensitivity}[args.study]
+    fn, _ = _study(args.study)
     t0 = time.perf_counter()
     results = fn(args.preset, args.out, quiet=args.quiet, workers=args.workers)
     print(results["table_md"], end="")
@@ -206,16 +296,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_list(_: argparse.Namespace) -> int:
     from distalign.distributional.config import ALGORITHMS, PRESETS
-    from distalign.experiments import nchain
+    from distalign.lsvi.config import ALGORITHMS as LSVI_ALGORITHMS
 
-    print("algorithms:")
+    print("algorithms (distalign train):")
     for name, a in ALGORITHMS.items():
         print(f"  {name:16s} {a.summary}")
+    print("learners (distalign lsvi):")
+    for name, text in LSVI_ALGORITHMS.items():
+        print(f"  {name:16s} {text}")
     print("studies (distalign reproduce STUDY --preset P):")
-    for name, text in STUDIES.items():
-        print(f"  {name:19s} {text}; presets: {', '.join(nchain.PRESETS)}")
+    for name, (_, _, text) in STUDIES.items():
+        print(f"  {name:19s} {text}; presets: {', '.join(_study(name)[1])}")
     print("train presets (--preset): " + ", ".join(PRESETS))
     print("environments: nchain, or any gymnasium id with a discrete action space")
+    print("MDPs (distalign lsvi --mdp): riverswim, random, linear, hard-linear")
     return 0
 
 
@@ -223,8 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return {"train": cmd_train, "reproduce": cmd_reproduce, "list": cmd_list}[args.command](
-            args)
+        return {"train": cmd_train, "lsvi": cmd_lsvi, "reproduce": cmd_reproduce,
+                "list": cmd_list}[args.command](args)
     except UserError as e:
         print(f"distalign: error: {e}", file=sys.stderr)
         return 2

@@ -264,23 +264,30 @@ def _rewards_from_means(means: np.ndarray, kind: str) -> tuple[np.ndarray, np.nd
 
 
 def random_mdp(S: int, A: int, H: int, rng: np.random.Generator, reward_atoms: int = 2,
-               concentration: float = 1.0, stationary: bool = False) -> EpisodicMDP:
+               concentration: float = 1.0, stationary: bool = False,
+               reward_grid: int | None = None) -> EpisodicMDP:
     """A random tabular MDP: P_h(.|s, a) ~ Dirichlet(concentration), reward atoms uniform on
     [0, 1] with Dirichlet(1) probabilities; the start state is 0. ``stationary`` repeats step 0's
-    kernel and rewards at every h."""
+    kernel and rewards at every h. With ``reward_grid = g`` the atoms are drawn from
+    {0, 1/g, ..., 1}, so returns live on a grid and the exact return law stays small."""
     require(S >= 1 and A >= 1 and H >= 1, f"S, A, H must be >= 1, got {(S, A, H)}")
     require(reward_atoms >= 1 and concentration > 0,
             "reward_atoms must be >= 1 and concentration > 0")
+    require(reward_grid is None or reward_grid >= 1, "reward_grid must be >= 1")
     Hg = 1 if stationary else H
     P = rng.dirichlet(np.full(S, concentration), size=(Hg, S, A))
-    rv = np.sort(rng.random((Hg, S, A, reward_atoms)), -1)
+    rv = rng.random((Hg, S, A, reward_atoms))
+    if reward_grid is not None:
+        rv = np.round(rv * reward_grid) / reward_grid
+    rv = np.sort(rv, -1)
     rp = rng.dirichlet(np.ones(reward_atoms), size=(Hg, S, A))
     if stationary:
         P, rv, rp = (np.repeat(x, H, 0) for x in (P, rv, rp))
     init = np.eye(S)[0]
     return EpisodicMDP(P, rv, rp, init, name="random",
                        info=dict(S=S, A=A, H=H, reward_atoms=reward_atoms,
-                                 concentration=concentration, stationary=stationary))
+                                 concentration=concentration, stationary=stationary,
+                                 reward_grid=reward_grid))
 
 
 def river_swim(S: int = 6, H: int = 20, p_right: float = 0.35, p_stay: float = 0.6,

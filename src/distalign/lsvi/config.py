@@ -41,6 +41,9 @@ class LSVIConfig:
                       "read literally) instead of step h only")
     project: bool = _f(True, "SF-LSVI: project infeasible moment vectors back onto the moment "
                        "space of [0, H] (counted); off = Alg. 3's clipping only")
+    projection: str = _f("sequential", "SF-LSVI: how to project: sequential (clip each moment "
+                         "into its interval given the lower ones; fast) or nearest (least "
+                         "squares on a grid law; slow)")
     epsilon: float = _f(0.1, "lsvi-egreedy: probability of a uniformly random action")
     delta: float = _f(0.1, "failure probability delta in the UCBVI log term and theory bonus")
     features: str = _f("auto", "feature map: auto (the MDP's own if linear, else one-hot), "
@@ -61,6 +64,8 @@ class LSVIConfig:
         require(0.0 < self.delta < 1.0, f"delta must be in (0, 1), got {self.delta}")
         require(self.features in ("auto", "onehot", "own"),
                 f"features must be auto, onehot or own, got {self.features!r}")
+        require(self.projection in ("sequential", "nearest"),
+                f"projection must be sequential or nearest, got {self.projection!r}")
         require(self.refresh >= 1, f"refresh must be >= 1, got {self.refresh}")
 
     def replace(self, **kw) -> LSVIConfig:

@@ -38,6 +38,7 @@ import numpy as np
 
 from distalign.lsvi.config import LSVIConfig
 from distalign.lsvi.linear import greedy_random_ties, phi_norms, sherman_morrison
+from distalign.sketches.moment_space import project_moments, project_moments_sequential
 
 
 class SFLSVI:
@@ -126,18 +127,19 @@ class SFLSVI:
         return pi
 
     def _project(self, vec: np.ndarray) -> np.ndarray:
-        from distalign.sketches.moment_space import is_feasible, project_moments
+        """Keep (psi_1, ..., psi_N) a moment vector of a law on [0, H] with psi_1 fixed.
 
-        ok = is_feasible(vec, self.H, normalized=self.cfg.normalize)
+        ``sequential`` clips each moment into its interval given the lower ones (exact and
+        cheap); ``nearest`` solves the least-squares projection on a grid (slower)."""
+        H, norm = self.H, self.cfg.normalize
         self.n_checked += vec.shape[0]
-        bad = ~ok
-        if bad.any():
-            self.n_projected += int(bad.sum())
-            fixed, _ = project_moments(vec[bad], self.H, fix_first=True,
-                                       normalized=self.cfg.normalize)
-            vec = vec.copy()
-            vec[bad, 1:] = fixed[:, 1:]
-        return vec
+        if self.cfg.projection == "nearest":
+            out, changed = project_moments(vec, H, fix_first=True, normalized=norm)
+        else:
+            out, changed = project_moments_sequential(vec, H, normalized=norm)
+        self.n_projected += int(changed.sum())
+        out[:, 0] = vec[:, 0]  # psi_1 steers; never moved
+        return out
 
     # ------------------------------------------------------------------------------- update
     def observe(self, states: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
