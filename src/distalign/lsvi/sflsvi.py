@@ -38,7 +38,7 @@ import numpy as np
 
 from distalign.lsvi.config import LSVIConfig
 from distalign.lsvi.linear import greedy_random_ties, phi_norms, sherman_morrison
-from distalign.sketches.moment_space import project_moments, project_moments_sequential
+from distalign.sketches.moment_space import _sequential, project_moments
 
 
 class SFLSVI:
@@ -136,7 +136,7 @@ class SFLSVI:
         if self.cfg.projection == "nearest":
             out, changed = project_moments(vec, H, fix_first=True, normalized=norm)
         else:
-            out, changed = project_moments_sequential(vec, H, normalized=norm)
+            out, changed = _sequential(vec, float(H), norm, 1e-10)
         self.n_projected += int(changed.sum())
         out[:, 0] = vec[:, 0]  # psi_1 steers; never moved
         return out

@@ -21,6 +21,8 @@ Conventions shared by every function here:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.optimize import nnls
 
@@ -319,39 +321,61 @@ def project_moments_sequential(
     Returns (projected, changed_mask) like :func:`project_moments`.
     """
     arr = _check_moments(psi, H)
-    N = arr.shape[-1]
-    mu = to_unit_moments(arr, H, normalized).copy()
-    changed = np.zeros(arr.shape[:-1], dtype=bool)
-    m = np.concatenate([np.ones(mu.shape[:-1] + (1,)), mu], axis=-1)  # m[..., n] = mu_n
+    return _sequential(arr, float(H), normalized, tol)
+
+
+@functools.lru_cache(maxsize=64)
+def _sequential_plan(N: int) -> tuple:
+    """Index arrays of the two Hausdorff matrices whose corner is mu_n, for n = 1..N."""
+    plan = []
     for n in range(1, N + 1):
         k = n // 2
         if n % 2 == 0:
             i = np.arange(k + 1)
-            lo = _schur_bound(m[..., i[:, None] + i[None, :]])
             j = np.arange(k)
-            idx = j[:, None] + j[None, :]
-            b = m[..., idx + 1] - m[..., idx + 2]
+            lower = (i[:, None] + i[None, :], None)
+            jj = j[:, None] + j[None, :]
+            upper = (jj + 1, jj + 2)
         else:
             i = np.arange(k + 1)
-            idx = i[:, None] + i[None, :]
-            lo = _schur_bound(m[..., idx + 1])
-            b = m[..., idx] - m[..., idx + 1]
+            ii = i[:, None] + i[None, :]
+            lower = (ii + 1, None)
+            upper = (ii, ii + 1)
+        plan.append((lower, upper))
+    return tuple(plan)
+
+
+def _sequential(arr: np.ndarray, H: float, normalized: bool, tol: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project_moments_sequential` on validated input (the learner's inner loop)."""
+    N = arr.shape[-1]
+    powers = np.arange(N)
+    scale = np.full(N, H) if normalized else H ** (powers + 1.0)
+    m = np.concatenate([np.ones(arr.shape[:-1] + (1,)), arr / scale], axis=-1)  # mu_0..mu_N
+    changed = np.zeros(arr.shape[:-1], dtype=bool)
+    for n, ((lo_idx, _), (up_a, up_b)) in enumerate(_sequential_plan(N), start=1):
+        lo = _schur_bound(m[..., lo_idx])
+        b = m[..., up_a] - m[..., up_b]
         hi = m[..., n - 1] - _schur_bound(b) if b.shape[-1] else m[..., n - 1]
         hi = np.maximum(hi, lo)  # rounding on the boundary
         x = m[..., n]
         bad = (x < lo - tol) | (x > hi + tol)
-        m[..., n] = np.where(bad, np.clip(x, lo, hi), x)
-        changed |= bad
+        if bad.any():
+            m[..., n] = np.where(bad, np.clip(x, lo, hi), x)
+            changed |= bad
     out = arr.copy()
     if np.any(changed):
-        proj = from_unit_moments(m[..., 1:], H, normalized)
-        out[changed] = proj[changed]
-        out[changed, 0] = np.clip(arr[changed, 0], 0.0, float(H))
-        # Once a moment sits on an end of its interval the law is determined (few atoms) and
-        # the later bounds are 0/0 in floating point; such rows (rare for N <= 4, a few
-        # percent of random vectors at N = 8) go to the grid projection.
-        still = np.zeros_like(changed)
-        still[changed] = ~is_feasible(out[changed], H, normalized=normalized)
-        if np.any(still):
-            out[still] = project_moments(arr[still], H, fix_first=True, normalized=normalized)[0]
+        out[changed] = m[changed][:, 1:] * scale
+        out[changed, 0] = np.clip(arr[changed, 0], 0.0, H)
+        if N >= 4:
+            # For n >= 4 the bounds need a (ridged) LU solve; once a moment sits on an end of
+            # its interval the law is determined (few atoms) and later bounds are 0/0 in
+            # floating point. Rows left infeasible (a few percent of random vectors at N = 8,
+            # none seen at N = 4) go to the grid projection. For N <= 3 the bounds are closed
+            # forms that stay exact on the boundary.
+            still = np.zeros_like(changed)
+            still[changed] = ~is_feasible(out[changed], H, normalized=normalized)
+            if np.any(still):
+                out[still] = project_moments(arr[still], H, fix_first=True,
+                                             normalized=normalized)[0]
     return out, changed
