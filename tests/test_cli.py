@@ -84,3 +84,36 @@ def test_console_script_and_list():
     assert done.returncode == 0
     for name in ("qrdqn", "dltv", "pdltv", "pqr", "pqr-sqrtlog-opt", "nchain-sensitivity"):
         assert name in done.stdout
+
+
+def test_lsvi_command_writes_the_run_contract(tmp_path):
+    out = tmp_path / "l"
+    assert main(["lsvi", "--algo", "sf-lsvi", "--mdp", "riverswim", "--horizon", "5",
+                 "--episodes", "30", "--n-moments", "3", "--bonus", "2", "--mdp-arg", "S=4",
+                 "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["episodes"] == 30 and res["cum_regret"] >= 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["learner"]["n_moments"] == 3 and cfg["mdp_kwargs"] == {"S": 4}
+    assert (out / "metrics.csv").read_text().count("\n") == 31
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--algo", "dqn", "--mdp", "riverswim"], "unknown algorithm"),
+    (["--algo", "sf-lsvi", "--mdp", "grid"], "unknown MDP"),
+    (["--algo", "sf-lsvi", "--mdp", "riverswim", "--lam", "0"], "lam must be > 0"),
+    (["--algo", "sf-lsvi", "--mdp", "riverswim", "--n-moments", "0"], "n_moments"),
+    (["--algo", "sf-lsvi", "--mdp", "riverswim", "--mdp-arg", "S=1"], "S >= 2"),
+    (["--algo", "sf-lsvi", "--mdp", "riverswim", "--mdp-arg", "S"], "KEY=VALUE"),
+])
+def test_lsvi_bad_input_is_one_line(tmp_path, capsys, argv, message):
+    code = main(["lsvi", *argv, "--horizon", "3", "--episodes", "2", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_list_names_every_study(capsys):
+    assert main(["list"]) == 0
+    text = capsys.readouterr().out
+    for study in ("sketch-table", "sflsvi-regret", "moment-tracking", "sf-lsvi", "ucbvi"):
+        assert study in text
