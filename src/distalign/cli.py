@@ -182,7 +182,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from distalign.distributional.config import PRESETS, AgentConfig
     from distalign.distributional.trainer import evaluate, train
     from distalign.envs.make import NCHAIN_NAMES
-    from distalign.io import read_json, write_config, write_csv, write_json, write_text
+    from distalign.io import read_json, write_config, write_csv, write_json
 
     require(args.steps >= 1, f"--steps must be >= 1, got {args.steps}")
     require(args.threads >= 1, f"--threads must be >= 1, got {args.threads}")
@@ -233,11 +233,20 @@ def cmd_train(args: argparse.Namespace) -> int:
                "wall_seconds": wall, "agent_steps_per_second": args.steps / max(log.seconds,
                                                                                  1e-9)}
     write_json(out / "results.json", results)
-    table = ("| algo | env | steps | final eval return | best eval return | steps/s |\n"
-             "|---|---|---|---|---|---|\n"
-             f"| {args.algo} | {args.env} | {args.steps} | {final:.2f} | "
-             f"{results['best_eval_return']:.2f} | {results['agent_steps_per_second']:.0f} |\n")
-    write_text(out / "table.md", table)
+    return _one_row_table(out, ("algo", "env", "steps", "final eval return",
+                                "best eval return", "steps/s"),
+                          (args.algo, args.env, args.steps, f"{final:.2f}",
+                           f"{results['best_eval_return']:.2f}",
+                           f"{results['agent_steps_per_second']:.0f}"))
+
+
+def _one_row_table(out: Path, header: tuple, row: tuple) -> int:
+    """``table.md`` of a single run (printed too); returns the exit status 0."""
+    from distalign.io import write_text
+
+    table = ("| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n| "
+             + " | ".join(map(str, row)) + " |\n")
+    write_text(Path(out) / "table.md", table)
     print(table, end="")
     return 0
 
@@ -247,7 +256,7 @@ def cmd_lsvi(args: argparse.Namespace) -> int:
 
     from distalign.envs.finite import make_mdp, optimal_values
     from distalign.experiments.sflsvi_regret import loglog_slope
-    from distalign.io import write_config, write_csv, write_json, write_text
+    from distalign.io import write_config, write_csv, write_json
     from distalign.lsvi import LSVIConfig, run_learner
 
     require(args.episodes >= 1, f"--episodes must be >= 1, got {args.episodes}")
@@ -272,13 +281,10 @@ def cmd_lsvi(args: argparse.Namespace) -> int:
                "seconds": r["seconds"], "episodes_per_second": args.episodes / r["seconds"],
                **{k: v for k, v in r.items() if k.startswith("moment_vectors")}}
     write_json(out / "results.json", results)
-    table = ("| learner | MDP | K | Reg(K) | log-log slope | episodes/s |\n"
-             "|---|---|---|---|---|---|\n"
-             f"| {cfg.algo} | {args.mdp} | {args.episodes} | {cum[-1]:.2f} | "
-             f"{results['loglog_slope']:.2f} | {results['episodes_per_second']:.0f} |\n")
-    write_text(out / "table.md", table)
-    print(table, end="")
-    return 0
+    return _one_row_table(out, ("learner", "MDP", "K", "Reg(K)", "log-log slope", "episodes/s"),
+                          (cfg.algo, args.mdp, args.episodes, f"{cum[-1]:.2f}",
+                           f"{results['loglog_slope']:.2f}",
+                           f"{results['episodes_per_second']:.0f}"))
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
