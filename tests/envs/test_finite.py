@@ -132,3 +132,11 @@ def test_make_mdp_names_and_errors():
         make_mdp("riverswim", 5, rng, colour="red")
     with pytest.raises(UserError, match="S >= 2"):
         river_swim(S=1)
+
+
+@pytest.mark.parametrize("call", [lambda: river_swim(H=0), lambda: random_mdp(3, 2, 0, None),
+                                  lambda: random_linear_mdp(3, 2, 0, 2, None),
+                                  lambda: hard_linear_mdp(0, 3, None)])
+def test_horizon_below_one_is_refused(call):
+    with pytest.raises(UserError, match="H"):
+        call()

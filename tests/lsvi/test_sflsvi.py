@@ -143,3 +143,28 @@ def test_pooled_reading_differs_on_step_dependent_dynamics():
 def test_bad_config_is_refused(kw, match):
     with pytest.raises(UserError, match=match):
         LSVIConfig(**kw)
+
+
+@pytest.mark.parametrize("projection", ["sequential", "nearest"])
+def test_projection_keeps_every_carried_moment_vector_feasible(projection):
+    """Clipping alone leaves (psi_1, ..., psi_N) infeasible (an optimistic psi_1 = V^k with
+    regression higher moments is often a negative variance); with projection every vector
+    the learner carries is the moment vector of a law on [0, H], and psi_1 is untouched."""
+    from distalign.sketches.moment_space import is_feasible
+
+    mdp = random_mdp(S=4, A=2, H=5, rng=np.random.default_rng(8))
+    runs = {}
+    for project in (False, True):
+        cfg = LSVIConfig(n_moments=4, bonus=1.0, project=project, projection=projection)
+        agent = make_learner(mdp, cfg, 0)
+        rng, sampler = np.random.default_rng(0), mdp.sampler()
+        for _ in range(60):
+            agent.observe(*sampler.episode(agent.plan(rng), rng))
+        agent.plan(np.random.default_rng(1))
+        runs[project] = agent
+    raw = runs[False].last["psi_v"][:-1]
+    fixed = runs[True].last["psi_v"][:-1]
+    assert not is_feasible(raw, mdp.H).all()
+    assert is_feasible(fixed, mdp.H, tol=1e-8).all()
+    assert np.array_equal(raw[..., 0], fixed[..., 0])
+    assert 0 < runs[True].n_projected <= runs[True].n_checked

@@ -39,6 +39,7 @@ from distalign.io import save_figure, write_config, write_csv, write_json, write
 from distalign.lsvi.config import LSVIConfig
 from distalign.lsvi.sflsvi import SFLSVI
 from distalign.sketches.distribution import DiscreteDist, dirac, mixture
+from distalign.sketches.functionals import CategoricalSketch, QuantileSketch
 
 PRESETS = {
     "smoke": {"K": 150, "seeds": 1, "checkpoints": 6, "N": 4, "N_density": 6, "bonus": 2.0,
@@ -86,22 +87,14 @@ class EmpiricalModel:
 
 def project_quantiles(dist: DiscreteDist, n: int) -> DiscreteDist:
     """W1 projection onto n equally weighted atoms at the midpoint levels (2i - 1)/(2n) (the
-    QR-DQN projection, Dabney et al. 2018, Lemma 2)."""
-    taus = (2 * np.arange(n) + 1) / (2 * n)
-    return DiscreteDist(np.asarray(dist.quantile(taus), dtype=float), np.full(n, 1.0 / n))
+    QR-DQN projection, Dabney et al. 2018, Lemma 2): the quantile sketch read as a law."""
+    return DiscreteDist(QuantileSketch(n=n)(dist), np.full(n, 1.0 / n))
 
 
 def project_categorical(dist: DiscreteDist, support: np.ndarray) -> DiscreteDist:
-    """C51's projection onto a fixed grid (Bellemare et al. 2017, Eq. 7): each atom's mass is
-    split between its two neighbouring grid points in proportion to proximity."""
-    x = np.clip(dist.atoms, support[0], support[-1])
-    idx = np.clip(np.searchsorted(support, x, side="right") - 1, 0, len(support) - 2)
-    lo, hi = support[idx], support[idx + 1]
-    w_hi = (x - lo) / (hi - lo)
-    p = np.zeros(len(support))
-    np.add.at(p, idx, dist.probs * (1 - w_hi))
-    np.add.at(p, idx + 1, dist.probs * w_hi)
-    return DiscreteDist(support.copy(), p)
+    """C51's projection onto a fixed grid (Bellemare et al. 2017, Eq. 7): the categorical
+    sketch's values are the grid probabilities."""
+    return DiscreteDist(support, CategoricalSketch(support=support)(dist))
 
 
 def projected_dp(model: EmpiricalModel, policy: np.ndarray, project) -> list[DiscreteDist]:
