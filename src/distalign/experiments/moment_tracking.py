@@ -12,8 +12,11 @@ greedy policy pi^k of that episode, we compare with the exact moments of pi^k's 
 * ``sf-lsvi (pi^k eval)``: SF-LSVI's regressions with no bonus, following pi^k;
 * ``sf-lsvi (own, optimistic)``: the psi_{1:N}(eta-bar_1^k(s_1)) the algorithm itself carries
   (Alg. 3 line 12), bonus included — n = 1 is V^k, optimistic by design;
-* ablations of the own estimate on the same data: ``no H^(n-1) normalization`` (raw moments,
-  clipped at H as line 11 says) and ``no bonus in cross terms``;
+* ablations of the own estimate on the same data: no feasibility projection (line 11's
+  clipping only), no H^(n-1) normalization (raw moments, clipped at H as line 11 says, no
+  projection: with the projection on, clipping is repaired and normalization changes nothing,
+  since ridge regression is equivariant to rescaling a target), and no bonus in the cross
+  terms of the higher-moment targets;
 * ``quantile DP (n_q)`` and ``categorical DP (n_c)``: distributional DP for pi^k on the
   empirical model of the *same* transitions, projected each step onto n_q quantiles (midpoint
   levels (2i-1)/(2 n_q), W1 projection) or onto the C51 grid of n_c atoms on [0, H].
@@ -133,15 +136,19 @@ def tracking_job(mdp_spec: dict, K: int, seed: int, N: int, N_density: int, bonu
     base = LSVIConfig(n_moments=N, bonus=bonus, lam=lam)
     learners = {
         "main": SFLSVI(H, S, A, phi, base),
-        "no_normalization": SFLSVI(H, S, A, phi, base.replace(normalize=False)),
+        "no_projection": SFLSVI(H, S, A, phi, base.replace(project=False)),
+        "no_normalization": SFLSVI(H, S, A, phi, base.replace(normalize=False, project=False)),
         "no_cross_bonus": SFLSVI(H, S, A, phi, base.replace(cross_term_bonus=False)),
         "density": SFLSVI(H, S, A, phi, base.replace(n_moments=N_density)),
     }
     model = EmpiricalModel(mdp)
     sampler = mdp.sampler()
     rng_env, rng_agent = np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
-    methods = (["sf-lsvi (pi^k eval)", "sf-lsvi (own, optimistic)", "no H^(n-1) normalization",
-                "no bonus in cross terms"] + [f"quantile DP ({q})" for q in n_q]
+    ablations = {"no_projection": "own, no projection (clip only)",
+                 "no_normalization": "own, no H^(n-1) normalization (clip at H, no projection)",
+                 "no_cross_bonus": "own, no bonus in cross terms"}
+    methods = (["sf-lsvi (pi^k eval)", "sf-lsvi (own, optimistic)", *ablations.values()]
+               + [f"quantile DP ({q})" for q in n_q]
                + [f"categorical DP ({c})" for c in n_c])
     err = np.full((len(checkpoints), len(methods), N), np.nan)
     cps = set(checkpoints)
@@ -156,12 +163,13 @@ def tracking_job(mdp_spec: dict, K: int, seed: int, N: int, N_density: int, bonu
             est = [learners["main"].policy_moments(policy)[s1]]
             learners["main"]._backward(policy=policy, bonus=True)
             est.append(learners["main"].last["psi_v"][0, s1])
-            for name in ("no_normalization", "no_cross_bonus"):
+            owners = ["main", "main", *ablations]
+            for name in ablations:
                 learners[name]._backward(policy=policy, bonus=True)
                 est.append(learners[name].last["psi_v"][0, s1])
-            for i, e in enumerate(est):
-                scale = learners["no_normalization" if i == 2 else "main"].scale[1:]
-                err[row, i] = np.abs(e * scale / H ** np.arange(1, N + 1) - exact)
+            for i, (e, owner) in enumerate(zip(est, owners, strict=True)):
+                raw = e * learners[owner].scale[1:]  # E[Z^n]
+                err[row, i] = np.abs(raw / H ** np.arange(1, N + 1) - exact)
             i = len(est)
             for q in n_q:
                 law = projected_dp(model, policy, lambda d, q=q: project_quantiles(d, q))[s1]
