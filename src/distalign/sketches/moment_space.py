@@ -21,8 +21,7 @@ Conventions shared by every function here:
 
 from __future__ import annotations
 
-import functools
-
+import numba
 import numpy as np
 from scipy.optimize import nnls
 
@@ -324,58 +323,172 @@ def project_moments_sequential(
     return _sequential(arr, float(H), normalized, tol)
 
 
-@functools.lru_cache(maxsize=64)
-def _sequential_plan(N: int) -> tuple:
-    """Index arrays of the two Hausdorff matrices whose corner is mu_n, for n = 1..N."""
-    plan = []
-    for n in range(1, N + 1):
-        k = n // 2
-        if n % 2 == 0:
-            i = np.arange(k + 1)
-            j = np.arange(k)
-            lower = (i[:, None] + i[None, :], None)
-            jj = j[:, None] + j[None, :]
-            upper = (jj + 1, jj + 2)
+@numba.njit(cache=True)
+def _schur_nb(A: np.ndarray, size: int) -> float:
+    """v^T (M + eps I)^-1 v for the leading ``size`` x ``size`` block [[M, v], [v^T, c]] of A
+    (see :func:`_schur_bound`), by Gaussian elimination with partial pivoting."""
+    d = size - 1
+    if d <= 0:
+        return 0.0
+    M = np.empty((d, d))
+    x = np.empty(d)
+    tr = 0.0
+    for i in range(d):
+        for j in range(d):
+            M[i, j] = A[i, j]
+        x[i] = A[i, d]
+        tr += A[i, i]
+    eps = 1e-13 * max(tr, 1e-3)
+    for i in range(d):
+        M[i, i] += eps
+    v = x.copy()
+    for c in range(d):
+        p = c
+        for i in range(c + 1, d):
+            if abs(M[i, c]) > abs(M[p, c]):
+                p = i
+        if p != c:
+            for j in range(d):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+            x[c], x[p] = x[p], x[c]
+        piv = M[c, c] if M[c, c] != 0.0 else 1e-300
+        for i in range(c + 1, d):
+            f = M[i, c] / piv
+            for j in range(c, d):
+                M[i, j] -= f * M[c, j]
+            x[i] -= f * x[c]
+    for i in range(d - 1, -1, -1):
+        acc = x[i]
+        for j in range(i + 1, d):
+            acc -= M[i, j] * x[j]
+        x[i] = acc / (M[i, i] if M[i, i] != 0.0 else 1e-300)
+    out = 0.0
+    for i in range(d):
+        out += v[i] * x[i]
+    return out
+
+
+@numba.njit(cache=True)
+def _sequential_rows(m: np.ndarray, tol: float, changed: np.ndarray) -> None:
+    """In place on unit moments m[r, 0..N] (m[r, 0] = 1): the clipping loop of
+    :func:`project_moments_sequential`, row by row."""
+    R, N1 = m.shape
+    A = np.empty((N1, N1))
+    for r in range(R):
+        for n in range(1, N1):
+            k = n // 2
+            if n % 2 == 0:
+                for i in range(k + 1):
+                    for j in range(k + 1):
+                        A[i, j] = m[r, i + j]
+                lo = _schur_nb(A, k + 1)
+                for i in range(k):
+                    for j in range(k):
+                        A[i, j] = m[r, i + j + 1] - m[r, i + j + 2]
+                hi = m[r, n - 1] - _schur_nb(A, k)
+            else:
+                for i in range(k + 1):
+                    for j in range(k + 1):
+                        A[i, j] = m[r, i + j + 1]
+                lo = _schur_nb(A, k + 1)
+                for i in range(k + 1):
+                    for j in range(k + 1):
+                        A[i, j] = m[r, i + j] - m[r, i + j + 1]
+                hi = m[r, n - 1] - _schur_nb(A, k + 1)
+            if hi < lo:
+                hi = lo
+            if m[r, n] < lo - tol:
+                m[r, n] = lo
+                changed[r] = True
+            elif m[r, n] > hi + tol:
+                m[r, n] = hi
+                changed[r] = True
+
+
+@numba.njit(cache=True)
+def _psd_nb(A: np.ndarray, size: int, tol: float) -> bool:
+    """Whether the leading block is PSD up to tol * max(1, trace): a Cholesky of the shifted
+    block (trace >= spectral radius for a PSD block, so this is at least as lenient as
+    :func:`is_feasible`'s relative test)."""
+    if size == 0:
+        return True
+    tr = 0.0
+    for i in range(size):
+        tr += A[i, i]
+    shift = tol * max(1.0, abs(tr))
+    L = np.zeros((size, size))
+    for j in range(size):
+        acc = A[j, j] + shift
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        if acc < 0.0:
+            return False
+        L[j, j] = np.sqrt(acc)
+        for i in range(j + 1, size):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc / L[j, j] if L[j, j] > 0.0 else 0.0
+    return True
+
+
+@numba.njit(cache=True)
+def _feasible_rows(m: np.ndarray, tol: float, rows: np.ndarray) -> np.ndarray:
+    """Hausdorff conditions (see :func:`_hausdorff_matrices`) for unit moments m[r, 0..N]."""
+    N = m.shape[1] - 1
+    k = N // 2
+    A = np.empty((k + 1, k + 1))
+    ok = np.ones(rows.size, dtype=np.bool_)
+    for t in range(rows.size):
+        r = rows[t]
+        if N % 2 == 0:
+            for i in range(k + 1):
+                for j in range(k + 1):
+                    A[i, j] = m[r, i + j]
+            good = _psd_nb(A, k + 1, tol)
+            for i in range(k):
+                for j in range(k):
+                    A[i, j] = m[r, i + j + 1] - m[r, i + j + 2]
+            good = good and _psd_nb(A, k, tol)
         else:
-            i = np.arange(k + 1)
-            ii = i[:, None] + i[None, :]
-            lower = (ii + 1, None)
-            upper = (ii, ii + 1)
-        plan.append((lower, upper))
-    return tuple(plan)
+            for i in range(k + 1):
+                for j in range(k + 1):
+                    A[i, j] = m[r, i + j + 1]
+            good = _psd_nb(A, k + 1, tol)
+            for i in range(k + 1):
+                for j in range(k + 1):
+                    A[i, j] = m[r, i + j] - m[r, i + j + 1]
+            good = good and _psd_nb(A, k + 1, tol)
+        ok[t] = good
+    return ok
 
 
 def _sequential(arr: np.ndarray, H: float, normalized: bool, tol: float
                 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`project_moments_sequential` on validated input (the learner's inner loop)."""
     N = arr.shape[-1]
-    powers = np.arange(N)
-    scale = np.full(N, H) if normalized else H ** (powers + 1.0)
-    m = np.concatenate([np.ones(arr.shape[:-1] + (1,)), arr / scale], axis=-1)  # mu_0..mu_N
-    changed = np.zeros(arr.shape[:-1], dtype=bool)
-    for n, ((lo_idx, _), (up_a, up_b)) in enumerate(_sequential_plan(N), start=1):
-        lo = _schur_bound(m[..., lo_idx])
-        b = m[..., up_a] - m[..., up_b]
-        hi = m[..., n - 1] - _schur_bound(b) if b.shape[-1] else m[..., n - 1]
-        hi = np.maximum(hi, lo)  # rounding on the boundary
-        x = m[..., n]
-        bad = (x < lo - tol) | (x > hi + tol)
-        if bad.any():
-            m[..., n] = np.where(bad, np.clip(x, lo, hi), x)
-            changed |= bad
-    out = arr.copy()
-    if np.any(changed):
-        out[changed] = m[changed][:, 1:] * scale
-        out[changed, 0] = np.clip(arr[changed, 0], 0.0, H)
+    scale = np.full(N, H) if normalized else H ** (np.arange(N) + 1.0)
+    flat = arr.reshape(-1, N)
+    m = np.empty((flat.shape[0], N + 1))
+    m[:, 0] = 1.0
+    m[:, 1:] = flat / scale
+    changed = np.zeros(flat.shape[0], dtype=np.bool_)
+    _sequential_rows(m, tol, changed)
+    out = flat.copy()
+    if changed.any():
+        out[changed] = m[changed, 1:] * scale
+        out[changed, 0] = np.clip(flat[changed, 0], 0.0, H)
         if N >= 4:
-            # For n >= 4 the bounds need a (ridged) LU solve; once a moment sits on an end of
-            # its interval the law is determined (few atoms) and later bounds are 0/0 in
+            # For n >= 4 the bounds need a (ridged) elimination; once a moment sits on an end
+            # of its interval the law is determined (few atoms) and later bounds are 0/0 in
             # floating point. Rows left infeasible (a few percent of random vectors at N = 8,
             # none seen at N = 4) go to the grid projection. For N <= 3 the bounds are closed
-            # forms that stay exact on the boundary.
+            # forms (1x1 blocks) that stay exact on the boundary.
+            m[:, 1:] = out / scale
+            rows = np.flatnonzero(changed)
             still = np.zeros_like(changed)
-            still[changed] = ~is_feasible(out[changed], H, normalized=normalized)
-            if np.any(still):
-                out[still] = project_moments(arr[still], H, fix_first=True,
+            still[rows] = ~_feasible_rows(m, 1e-9, rows)
+            if still.any():
+                out[still] = project_moments(flat[still], H, fix_first=True,
                                              normalized=normalized)[0]
-    return out, changed
+    return out.reshape(arr.shape), changed.reshape(arr.shape[:-1])
