@@ -51,7 +51,7 @@ PRESETS = {
                                 "kwargs": {"S": 4, "rewards": "bernoulli"}},
                   "random": {"name": "random", "H": 4,
                              "kwargs": {"S": 3, "A": 2, "reward_atoms": 3, "reward_grid": 4}}}},
-    "quick": {"K": 3000, "seeds": 3, "checkpoints": 16, "N": 4, "N_density": 8, "bonus": 2.0,
+    "quick": {"K": 10000, "seeds": 5, "checkpoints": 16, "N": 4, "N_density": 8, "bonus": 2.0,
               "lam": 0.1, "n_q": (4, 32), "n_c": (11, 51), "mdps": {
                   "riverswim": {"name": "riverswim", "H": 10,
                                 "kwargs": {"S": 6, "rewards": "bernoulli"}},

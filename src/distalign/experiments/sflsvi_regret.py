@@ -6,10 +6,13 @@ MDP, a random linear MDP with its own features), the regret against the exact V*
 episode's policy is evaluated exactly (``distalign.lsvi.runner``), so the curves carry no
 return noise. Every learner runs over a grid of bonus scales, "theory" being the scale of the
 analyses with their constants set to 1 (``lsvi.config.theory_bonus``; UCBVI's published
-constants). The "tuned" curve of a learner is its grid point with the least mean final
-regret, selected in hindsight on the same seeds (the sweep table shows every point). The
-log-log slope of the mean cumulative-regret curve over the last 90% of episodes is reported:
-sqrt(K) growth has slope 0.5, linear regret slope 1.
+constants), and the linear learners also over the ridge lambda: Jin et al.'s lambda = 1 acts,
+with one-hot (or nearly one-hot) features, as one pseudo-observation of return 0 at every
+(s, a), a pessimism the bonus must first overcome, so lambda = 0.01 is swept too.
+The "tuned" curve of a learner is its grid point with the least mean final regret, selected
+in hindsight on the same seeds (the sweep table shows every point). The log-log slope of the
+mean cumulative-regret curve over the last 90% of episodes is reported: sqrt(K) growth has
+slope 0.5, linear regret slope 1.
 
 SF-LSVI uses N = 4 normalized moments; since its higher moments never steer (they only feed
 their own regressions), its actions equal LSVI-UCB's at the same bonus, which the study
@@ -32,7 +35,8 @@ from distalign.lsvi.runner import run_learner
 LABELS = {"sf-lsvi": "SF-LSVI (N=4)", "lsvi-ucb": "LSVI-UCB", "ucbvi-hoeffding": "UCBVI-H",
           "ucbvi-bernstein": "UCBVI-B", "lsvi-egreedy": "eps-greedy LSVI", "random": "random"}
 LINEAR_GRID = ("theory", 10.0, 3.0, 1.0, 0.3)
-UCBVI_GRID = (1.0, 0.03, 0.01, 0.003)  # 1.0 = the published constants
+LAMS = (1.0, 0.01)  # ridge lambda of the linear learners; "theory" only with Jin et al.'s 1
+UCBVI_GRID = (1.0, 0.01, 0.003, 0.001, 0.0003)  # 1.0 = the published constants
 GRIDS = {"sf-lsvi": LINEAR_GRID, "lsvi-ucb": LINEAR_GRID, "ucbvi-hoeffding": UCBVI_GRID,
          "ucbvi-bernstein": UCBVI_GRID, "lsvi-egreedy": (0.0,), "random": (0.0,)}
 
@@ -41,17 +45,17 @@ PRESETS = {
         "riverswim": {"name": "riverswim", "H": 6, "kwargs": {"S": 4}},
         "random": {"name": "random", "H": 4, "kwargs": {"S": 4, "A": 2}},
         "linear": {"name": "linear", "H": 4, "kwargs": {"S": 8, "A": 3, "d": 4}}},
-        "grid": ("theory", 3.0), "ucbvi_grid": (1.0, 0.01)},
+        "grid": ("theory", 3.0), "lams": (1.0, 0.01), "ucbvi_grid": (1.0, 0.01)},
     "quick": {"K": 2000, "seeds": 5, "mdps": {
         "riverswim": {"name": "riverswim", "H": 20, "kwargs": {"S": 6}},
         "random": {"name": "random", "H": 10, "kwargs": {"S": 10, "A": 3}},
         "linear": {"name": "linear", "H": 10, "kwargs": {"S": 20, "A": 4, "d": 8}}},
-        "grid": LINEAR_GRID, "ucbvi_grid": UCBVI_GRID},
+        "grid": LINEAR_GRID, "lams": LAMS, "ucbvi_grid": UCBVI_GRID},
     "paper": {"K": 20000, "seeds": 10, "mdps": {
         "riverswim": {"name": "riverswim", "H": 20, "kwargs": {"S": 6}},
         "random": {"name": "random", "H": 10, "kwargs": {"S": 10, "A": 3}},
         "linear": {"name": "linear", "H": 10, "kwargs": {"S": 20, "A": 4, "d": 8}}},
-        "grid": LINEAR_GRID, "ucbvi_grid": UCBVI_GRID},
+        "grid": LINEAR_GRID, "lams": LAMS, "ucbvi_grid": UCBVI_GRID},
 }
 MDP_SEED = 0  # the random MDPs are one fixed instance; seeds vary the interaction
 
@@ -93,8 +97,11 @@ def loglog_slope(cum: np.ndarray, start_frac: float = 0.1) -> float:
     return float(np.polyfit(np.log(k[sel]), np.log(cum[sel]), 1)[0])
 
 
-def _key(mdp: str, algo: str, bonus) -> str:
-    return f"{mdp}__{algo}__{bonus}".replace(".", "p")
+def _key(mdp: str, algo: str, bonus, lam: float) -> str:
+    return f"{mdp}__{algo}__{bonus}__lam{lam:g}".replace(".", "p")
+
+
+LINEAR = ("sf-lsvi", "lsvi-ucb", "lsvi-egreedy")
 
 
 def run_sflsvi_regret(preset: str, out: Path, quiet: bool = False, workers: int | None = None,
@@ -108,17 +115,22 @@ def run_sflsvi_regret(preset: str, out: Path, quiet: bool = False, workers: int 
              "ucbvi-hoeffding": tuple(p["ucbvi_grid"]), "ucbvi-bernstein": tuple(p["ucbvi_grid"])}
     base = LSVIConfig()
     jobs, cells = [], []
+    lams = tuple(float(x) for x in p["lams"])
     for mname, spec in p["mdps"].items():
         mdp = build_mdp(spec)
         for algo, grid in grids.items():
-            for value in grid:
-                bonus = resolve_bonus(algo, value, mdp, K, base.n_moments, base.delta)
-                cfg = LSVIConfig(algo=algo, bonus=bonus).to_dict()
-                key = _key(mname, algo, value)
-                jobs.append(Job(key, regret_job, dict(mdp_spec=spec, cfg=cfg, K=K, seeds=seeds)))
-                cells.append((mname, algo, value, bonus, key))
+            for lam in (lams if algo in LINEAR else (1.0,)):
+                for value in grid:
+                    if value == "theory" and lam != 1.0:
+                        continue
+                    bonus = resolve_bonus(algo, value, mdp, K, base.n_moments, base.delta)
+                    cfg = LSVIConfig(algo=algo, bonus=bonus, lam=lam).to_dict()
+                    key = _key(mname, algo, value, lam)
+                    jobs.append(Job(key, regret_job,
+                                    dict(mdp_spec=spec, cfg=cfg, K=K, seeds=seeds)))
+                    cells.append((mname, algo, value, lam, bonus, key))
     write_config(out, {"study": "sflsvi-regret", "preset": preset, "K": K, "seeds": seeds,
-                       "mdps": p["mdps"], "mdp_seed": MDP_SEED, "grids": grids,
+                       "mdps": p["mdps"], "mdp_seed": MDP_SEED, "grids": grids, "lams": lams,
                        "learner_defaults": base.to_dict()})
     res = run_jobs(jobs, out, workers or default_workers(), not quiet, "sflsvi-regret")
 
@@ -129,12 +141,13 @@ def run_sflsvi_regret(preset: str, out: Path, quiet: bool = False, workers: int 
         mdp = build_mdp(spec)
         entry = {"spec": spec, "v_star": float(optimal_values(mdp)[1][0] @ mdp.init),
                  "sweep": {}, "tuned": {}}
-        for m2, algo, value, bonus, key in cells:
+        for m2, algo, value, lam, bonus, key in cells:
             if m2 != mname:
                 continue
             cum = np.cumsum(res[key]["regret"], axis=1)
             mean = cum.mean(0)
-            cell = {"bonus_point": value, "bonus": bonus,
+            cell = {"bonus_point": value, "bonus": bonus, "lam": lam,
+                    "linear": algo in LINEAR,
                     "final_regret_mean": float(mean[-1]),
                     "final_regret_std": float(cum[:, -1].std(ddof=1)) if len(seeds) > 1 else 0.0,
                     "final_regret_per_seed": cum[:, -1].tolist(),
@@ -148,7 +161,8 @@ def run_sflsvi_regret(preset: str, out: Path, quiet: bool = False, workers: int 
                 cell["projected_fraction"] = float(res[key]["projected"]) / chk if chk else 0.0
             entry["sweep"].setdefault(algo, []).append(cell)
             for k in checkpoints:
-                rows.append({"mdp": mname, "algo": algo, "bonus_point": value, "episode": int(k),
+                rows.append({"mdp": mname, "algo": algo, "bonus_point": value, "lam": lam,
+                             "episode": int(k),
                              "cum_regret_mean": float(mean[k - 1]),
                              "cum_regret_std": float(cum[:, k - 1].std())})
         for algo, sweep in entry["sweep"].items():
@@ -168,7 +182,8 @@ def run_sflsvi_regret(preset: str, out: Path, quiet: bool = False, workers: int 
 
 def _fmt_bonus(cell) -> str:
     v = cell["bonus_point"]
-    return f"theory ({cell['bonus']:.3g})" if v == "theory" else f"{cell['bonus']:.3g}"
+    text = f"theory ({cell['bonus']:.3g})" if v == "theory" else f"{cell['bonus']:.3g}"
+    return f"{text}, λ={cell['lam']:g}" if cell.get("linear") else text
 
 
 def _table(results: dict) -> str:
@@ -182,7 +197,7 @@ def _table(results: dict) -> str:
                   "regret/episode, last 10% | theory-scale Reg(K) |", "|---|---|---|---|---|---|"]
         for algo, cell in entry["tuned"].items():
             theory = next((c["final_regret_mean"] for c in entry["sweep"][algo]
-                           if c["bonus_point"] in ("theory", 1.0)
+                           if c["bonus_point"] == ("theory" if algo in LINEAR else 1.0)
                            and algo not in ("random", "lsvi-egreedy")), None)
             lines.append(f"| {LABELS[algo]} | {_fmt_bonus(cell)} | {cell['final_regret_mean']:.1f}"
                          f" ± {cell['final_regret_std']:.1f} | {cell['loglog_slope']:.2f} | "
@@ -209,7 +224,7 @@ def _figures(results, res, cells, mdps, K, out: Path) -> None:
     k = np.arange(1, K + 1)
     for ax, mname in zip(axes[0], names, strict=True):
         for algo, cell in results["mdps"][mname]["tuned"].items():
-            key = _key(mname, algo, cell["bonus_point"])
+            key = _key(mname, algo, cell["bonus_point"], cell["lam"])
             cum = np.cumsum(res[key]["regret"], axis=1)
             m, sd = cum.mean(0), cum.std(0)
             ls = "--" if algo == "lsvi-ucb" else "-"
@@ -229,12 +244,15 @@ def _figures(results, res, cells, mdps, K, out: Path) -> None:
     for ax, mname in zip(axes[0], names, strict=True):
         for algo in ("sf-lsvi", "ucbvi-hoeffding", "ucbvi-bernstein"):
             sweep = results["mdps"][mname]["sweep"][algo]
-            xs = [c["bonus"] for c in sweep]
-            ax.plot(xs, [c["final_regret_mean"] for c in sweep], "o-", label=LABELS[algo])
+            for lam in sorted({c["lam"] for c in sweep}, reverse=True):
+                pts = sorted((c["bonus"], c["final_regret_mean"]) for c in sweep
+                             if c["lam"] == lam)
+                label = LABELS[algo] + (f", λ={lam:g}" if algo == "sf-lsvi" else "")
+                ax.plot(*zip(*pts, strict=True), "o-", label=label)
         ax.axhline(results["mdps"][mname]["tuned"]["random"]["final_regret_mean"], color="k",
                    ls=":", label="random")
         ax.set_xscale("log")
-        ax.set_xlabel("bonus scale (rightmost SF-LSVI point: theory)")
+        ax.set_xlabel("bonus scale (rightmost SF-LSVI λ=1 point: theory)")
         ax.set_ylabel(f"Reg(K={K})")
         ax.set_title(mname)
         ax.legend(fontsize=7)
