@@ -35,6 +35,8 @@ STUDIES = {
     "moment-tracking": ("moment_tracking", "run_moment_tracking",
                         "Sec. 4.4: moment estimates vs exact moments; quantile/categorical DP; "
                         "density reconstruction"),
+    "ppl-tabular": ("ppl_tabular", "run_ppl_tabular",
+                    "Table 5.2 shape on exact MaxEnt MDPs: BC, SFT, CPL, DPO, PPL, PPL-det"),
 }
 
 

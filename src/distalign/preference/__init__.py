@@ -1,0 +1,1 @@
+"""Chapter 5: preference datasets with policy labels, labelers and losses."""

@@ -1,0 +1,72 @@
+"""The tabular preference trainer: every method, seed batching, and the identities of §5.2.3."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from distalign.errors import UserError
+from distalign.experiments import ppl_tabular as study
+from distalign.preference.tabular import METHODS, StackedData, TabularConfig, train_tabular
+
+SPEC = {"kind": "random", "S": 6, "A": 3, "gamma": 0.9}
+
+
+@pytest.fixture(scope="module")
+def setting():
+    mdp = study.build_mdp(SPEC)
+    data, _ = study.make_data(SPEC, "heterogeneous", "dense", [0, 1], 6, 64, 0.0, None)
+    return mdp, study.ground_truth(mdp), data
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_trains_to_valid_policies(setting, method):
+    mdp, gt, data = setting
+    pis = train_tabular(TabularConfig(method=method, steps=30), data, mdp.S, mdp.A, seed=0)
+    assert pis.shape == (2, mdp.S, mdp.A) and np.allclose(pis.sum(-1), 1.0)
+
+
+def test_preference_learning_beats_uniform_and_bc(setting):
+    mdp, gt, data = setting
+    res = {m: study.evaluate(mdp, gt, train_tabular(TabularConfig(method=m, steps=300), data,
+                                                     mdp.S, mdp.A, seed=0))
+           for m in ("bc", "ppl", "cpl")}
+    for m in ("ppl", "cpl"):
+        assert res[m]["normalized_return"].mean() > 0.5
+        assert res[m]["normalized_return"].mean() > res["bc"]["normalized_return"].mean() + 0.1
+
+
+def test_ppl_with_no_lookahead_trains_exactly_like_cpl(setting):
+    mdp, _, data = setting
+    a = train_tabular(TabularConfig(method="ppl", steps=40, lookahead=0), data, mdp.S, mdp.A, 3)
+    b = train_tabular(TabularConfig(method="cpl", steps=40), data, mdp.S, mdp.A, 3)
+    assert np.allclose(a, b, atol=1e-12)
+
+
+def test_ppl_with_one_hot_labels_trains_exactly_like_ppl_deterministic(setting):
+    mdp, _, data = setting
+    one_hot = StackedData(data.obs, data.actions, np.eye(mdp.A)[data.actions],
+                          scores=data.scores)
+    a = train_tabular(TabularConfig(method="ppl", steps=40), one_hot, mdp.S, mdp.A, 3)
+    b = train_tabular(TabularConfig(method="ppl-det", steps=40), data, mdp.S, mdp.A, 3)
+    assert np.allclose(a, b, atol=1e-10)
+
+
+def test_runs_in_a_batch_do_not_interact(setting):
+    """Each run sees only its own data: perturbing run 1's segments leaves run 0 unchanged."""
+    mdp, _, data = setting
+    other = StackedData(data.obs.copy(), data.actions.copy(), data.label_probs.copy(),
+                        scores=data.scores.copy())
+    other.scores[1] = -other.scores[1]
+    cfg = TabularConfig(method="ppl", steps=40)
+    a = train_tabular(cfg, data, mdp.S, mdp.A, 5)
+    b = train_tabular(cfg, other, mdp.S, mdp.A, 5)
+    assert np.allclose(a[0], b[0], atol=1e-12) and not np.allclose(a[1], b[1])
+
+
+@pytest.mark.parametrize("kw, match", [(dict(method="ipo"), "unknown method"),
+                                       (dict(lam=-1.0), "lam"), (dict(lookahead=-1), "L"),
+                                       (dict(lr=0.0), "lr")])
+def test_bad_config(kw, match):
+    with pytest.raises(UserError, match=match):
+        TabularConfig(**kw)
