@@ -24,8 +24,8 @@ def test_contract_and_datasets(smoke):
     for name in ("config.json", "metrics.csv", "results.json", "table.md",
                  "table5_2_tabular.png"):
         assert (out / name).stat().st_size > 0, name
-    files = sorted((out / "datasets").glob("*.npz"))
-    assert len(files) == 2 * 2 * 2 * 2  # MDPs x kinds x pairings x seeds
+    files = sorted((out / "datasets").glob("*/*.npz"))
+    assert len(files) == 2 * 2 * 2 * 2 * 2  # rules x MDPs x kinds x pairings x seeds
     segments, pairs, meta = load_dataset(files[0])
     assert segments.label_kind == "categorical" and meta["alpha"] == 0.1
     assert "regret" in segments.scores
@@ -37,8 +37,8 @@ def test_every_cell_is_filled_and_preferences_help(smoke):
         ppl, bc = [], []
         for kind in ("homogeneous", "heterogeneous"):
             for pairing in ("dense", "sparse"):
-                cell = entry["main"][kind][pairing]
-                assert set(cell) == {"bc", "sft", "cpl", "dpo", "ppl", "ppl-det"}
+                cell = entry["main"]["deterministic"][kind][pairing]
+                assert set(cell) == {"bc", "sft", "cpl", "dpo", "ppl", "ppl-det", "ppl-exact"}
                 ppl.append(cell["ppl"]["normalized_return"]["mean"])
                 bc.append(cell["bc"]["normalized_return"]["mean"])
                 assert all(np.isfinite(c["kl_star"]["mean"]) for c in cell.values())

@@ -70,3 +70,35 @@ def test_runs_in_a_batch_do_not_interact(setting):
 def test_bad_config(kw, match):
     with pytest.raises(UserError, match=match):
         TabularConfig(**kw)
+
+
+def test_torch_sequential_kl_equals_the_exact_solver():
+    import torch
+
+    from distalign.envs.finite import sequential_kl
+    from distalign.preference.tabular import sequential_kl_table
+
+    mdp = study.build_mdp(SPEC)
+    rng = np.random.default_rng(0)
+    beh = rng.dirichlet(np.ones(mdp.A), size=(2, mdp.S))
+    learner = rng.dirichlet(np.ones(mdp.A), size=(3, mdp.S))
+    inv = np.linalg.inv(np.eye(mdp.S)[None] - mdp.gamma * np.einsum("ksa,sat->kst", beh,
+                                                                      mdp.P))
+    D = sequential_kl_table(torch.as_tensor(mdp.P), mdp.gamma, torch.as_tensor(beh),
+                            torch.as_tensor(inv), torch.log(torch.as_tensor(learner))).numpy()
+    for r in range(3):
+        for k in range(2):
+            assert np.allclose(D[r, k], sequential_kl(mdp, beh[k], learner[r]), atol=1e-10)
+
+
+def test_correctly_specified_regret_model_recovers_pi_star():
+    """Under Bradley-Terry regret labels (§5.2.2) the exact regret model is the true one (Thm
+    5.2.4): with lam = 1 it gets closer to pi* than CPL, which assumes optimal behaviour."""
+    mdp = study.build_mdp(SPEC)
+    gt = study.ground_truth(mdp)
+    data, _ = study.make_data(SPEC, "heterogeneous", "dense", [0, 1], 8, 128, 0.0, None,
+                              "bt-soft")
+    kl = {m: study.evaluate(mdp, gt, train_tabular(
+        TabularConfig(method=m, steps=600, lam=1.0), data, mdp.S, mdp.A, 0))["kl_star"].mean()
+          for m in ("cpl", "ppl-exact")}
+    assert kl["ppl-exact"] < 0.5 * kl["cpl"], kl

@@ -11,13 +11,17 @@ average eps).
 Data. Each segment (length T) starts after a random burn-in of 0..2T steps from the start
 state and carries its behaviour policy's action distribution at every visited state (the
 policy label). Labels come from the regret-based model of §5.2.2: segment score
--sum_t Reg^{pi_b}(s_t, a_t) with Reg = V*(s) - Q^{pi_b}(s, a) (Eq. 5.2, soft, exact),
-deterministic by default (ties 1/2). Dense: M segments, pairs drawn on the fly; sparse: 8M
+-sum_t Reg^{pi_b}(s_t, a_t) with Reg = V*(s) - Q^{pi_b}(s, a) (Eq. 5.2, soft, exact), either
+deterministic (ties 1/2; what the dissertation's MetaWorld labels are) or the Bradley-Terry
+probability sigma(score_1 - score_2) itself ("bt-soft"), under which the regret model is
+correctly specified. Dense: M segments, pairs drawn on the fly; sparse: 8M
 segments in a random perfect matching (each compared once), as CPL's 2.5k dense / 20k sparse.
 Every method of a cell trains on the same data (seeded by MDP, data kind, pairing and seed),
 and each seed's dataset is written to ``OUT/datasets/`` in the documented npz format.
 
-Metrics, exact: the return of the learned policy normalised so that uniform = 0 and pi* = 1;
+Metrics, exact: the MaxEnt (soft, alpha = 0.1) return of the learned policy normalised so
+that uniform = 0 and pi* = 1 (pi* maximises it, so it is at most 1); the same for the
+entropy-free return (which a policy more deterministic than pi* can push above 1);
 KL(pi* || pi-hat) averaged over pi*'s discounted state occupancy; and the mass pi-hat puts on
 pi_worst's action there (CPL's likelihood mismatch shows up as mass learned from what a poor
 behaviour policy happened to do in preferred segments). Mean and 95 % t-intervals over seeds.
@@ -43,11 +47,12 @@ from distalign.experiments.common import Job, check_preset, default_workers, run
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 from distalign.preference.tabular import StackedData, TabularConfig, train_tabular
 
-METHODS = ("bc", "sft", "cpl", "dpo", "ppl", "ppl-det")
+METHODS = ("bc", "sft", "cpl", "dpo", "ppl", "ppl-det", "ppl-exact")
 LABELS = {"bc": "BC", "sft": "SFT", "cpl": "CPL(λ)", "dpo": "DPO", "ppl": "PPL(λ, L)",
-          "ppl-det": "PPL-deterministic"}
+          "ppl-det": "PPL-deterministic", "ppl-exact": "PPL-exact (regret model)"}
 BEHAVIOURS = {"good": 0.2, "medium": 0.5, "poor": 0.8}
 KINDS = {"homogeneous": (("medium", 1.0),), "heterogeneous": (("good", 0.5), ("poor", 0.5))}
+RULES = ("deterministic", "bt-soft")  # hard regret labels (the MetaWorld protocol) or P itself
 ALPHA = 0.1
 
 PRESETS = {
@@ -84,7 +89,10 @@ def ground_truth(mdp: DiscountedMDP) -> dict:
     occ = (1 - mdp.gamma) * np.linalg.solve((np.eye(mdp.S) - mdp.gamma * P_star).T, mdp.init)
     return {"pi_star": pi_star, "worst": worst, "behaviours": behaviours, "regret": reg,
             "occupancy": occ, "J_star": policy_return(mdp, pi_star),
-            "J_unif": policy_return(mdp, np.full((mdp.S, mdp.A), 1.0 / mdp.A))}
+            "J_unif": policy_return(mdp, np.full((mdp.S, mdp.A), 1.0 / mdp.A)),
+            "Js_star": float(mdp.init @ V),
+            "Js_unif": float(mdp.init @ soft_policy_evaluation(
+                mdp, np.full((mdp.S, mdp.A), 1.0 / mdp.A), ALPHA)[1])}
 
 
 def sample_segments(mdp: DiscountedMDP, gt: dict, kind: str, n: int, T: int,
@@ -123,7 +131,8 @@ def sample_segments(mdp: DiscountedMDP, gt: dict, kind: str, n: int, T: int,
 
 
 def make_data(mdp_spec: dict, kind: str, pairing: str, seeds: list[int], T: int, M: int,
-              flip: float, out: Path | None) -> tuple[StackedData, list[dict]]:
+              flip: float, out: Path | None, label_rule: str = "deterministic"
+              ) -> tuple[StackedData, list[dict]]:
     from distalign.preference.data import PreferenceSet, SegmentSet, save_dataset, sparse_pairs
 
     mdp = build_mdp(mdp_spec)
@@ -140,7 +149,8 @@ def make_data(mdp_spec: dict, kind: str, pairing: str, seeds: list[int], T: int,
         if pairing == "sparse":
             first, second = sparse_pairs(n, rng)
             s1, s2 = seg["score"][first], seg["score"][second]
-            y = np.where(s1 > s2, 1.0, np.where(s1 < s2, 0.0, 0.5))
+            y = (1.0 / (1.0 + np.exp(-(s1 - s2))) if label_rule == "bt-soft"
+                 else np.where(s1 > s2, 1.0, np.where(s1 < s2, 0.0, 0.5)))
             if flip > 0:
                 y = np.where(rng.random(y.size) < flip, 1.0 - y, y)
             swap = y < 0.5
@@ -159,10 +169,14 @@ def make_data(mdp_spec: dict, kind: str, pairing: str, seeds: list[int], T: int,
                          segments, pset, meta={"mdp": mdp_spec, "kind": kind, "T": T,
                                                "pairing": pairing, "flip": flip,
                                                "alpha": ALPHA, "behaviours": BEHAVIOURS})
+    names = [name for name, _ in KINDS[kind]]
     data = StackedData(np.stack(obs), np.stack(act), np.stack(lab),
                        pairs=(tuple(np.stack(x) for x in zip(*pairs, strict=True))
                               if pairing == "sparse" else None),
-                       scores=np.stack(scores) if pairing == "dense" else None, flip=flip)
+                       scores=np.stack(scores) if pairing == "dense" else None, flip=flip,
+                       behaviour_id=np.stack([seg["behaviour_id"] for seg in per_seed]),
+                       behaviours=np.stack([gt["behaviours"][nm] for nm in names]),
+                       P=mdp.P, gamma=mdp.gamma, label_rule=label_rule)
     return data, per_seed
 
 
@@ -179,22 +193,26 @@ def evaluate(mdp: DiscountedMDP, gt: dict, pis: np.ndarray) -> dict[str, np.ndar
     """Exact metrics of R learned policies (R, S, A)."""
     J = np.array([policy_return(mdp, p) for p in pis])
     norm = (J - gt["J_unif"]) / (gt["J_star"] - gt["J_unif"])
+    Js = np.array([mdp.init @ soft_policy_evaluation(mdp, p, ALPHA)[1] for p in pis])
+    soft = (Js - gt["Js_unif"]) / (gt["Js_star"] - gt["Js_unif"])
     ps = gt["pi_star"]
     kl = np.array([gt["occupancy"] @ (ps * (np.log(ps) - np.log(np.maximum(p, 1e-300))))
                   .sum(-1) for p in pis])
     bad = np.array([gt["occupancy"] @ (p * gt["worst"]).sum(-1) for p in pis])
-    return {"normalized_return": norm, "kl_star": kl, "worst_action_mass": bad}
+    return {"normalized_soft_return": soft, "normalized_return": norm, "kl_star": kl,
+            "worst_action_mass": bad}
 
 
 def cell_job(mdp_spec: dict, kind: str, pairing: str, method: str, cfg: dict, seeds: list[int],
-             T: int, M: int, flip: float, dataset_dir: str | None) -> dict[str, np.ndarray]:
+             T: int, M: int, flip: float, dataset_dir: str | None,
+             label_rule: str = "deterministic") -> dict[str, np.ndarray]:
     import torch
 
     torch.set_num_threads(1)
     mdp = build_mdp(mdp_spec)
     gt = ground_truth(mdp)
     data, _ = make_data(mdp_spec, kind, pairing, seeds, T, M, flip,
-                        Path(dataset_dir) if dataset_dir else None)
+                        Path(dataset_dir) if dataset_dir else None, label_rule)
     pis = train_tabular(TabularConfig(method=method, **cfg), data, mdp.S, mdp.A,
                         seed=hash_key(mdp_spec, kind, pairing, method, seeds))
     return evaluate(mdp, gt, pis)
@@ -217,26 +235,31 @@ def run_ppl_tabular(preset: str, out: Path, quiet: bool = False, workers: int | 
     lookahead = min(4, T - 1)
     jobs, cells = [], []
 
-    def add(tag, mname, spec, kind, pairing, method, cfg, flip=0.0, save=False):
-        key = f"{tag}__{mname}__{kind}__{pairing}__{method}".replace(".", "p")
-        ddir = str(out / "datasets") if save else None
+    def add(tag, mname, spec, kind, pairing, method, cfg, flip=0.0, save=False,
+            rule="deterministic"):
+        key = f"{tag}__{rule}__{mname}__{kind}__{pairing}__{method}".replace(".", "p")
+        ddir = str(out / "datasets" / rule) if save else None
         jobs.append(Job(key, cell_job, dict(mdp_spec=spec, kind=kind, pairing=pairing,
                                             method=method, cfg=cfg, seeds=seeds, T=T, M=M,
-                                            flip=flip, dataset_dir=ddir)))
-        cells.append((tag, mname, kind, pairing, method, cfg, flip, key))
+                                            flip=flip, dataset_dir=ddir, label_rule=rule)))
+        cells.append((tag, rule, mname, kind, pairing, method, cfg, flip, key))
 
     for mname, spec in p["mdps"].items():
-        for kind in KINDS:
-            for pairing in ("dense", "sparse"):
-                for i, method in enumerate(METHODS):
-                    add("main", mname, spec, kind, pairing, method,
-                        {**base, "lookahead": lookahead}, save=(i == 0))
+        for rule in RULES:
+            for kind in KINDS:
+                for pairing in ("dense", "sparse"):
+                    for i, method in enumerate(METHODS):
+                        add("main", mname, spec, kind, pairing, method,
+                            {**base, "lookahead": lookahead}, save=(i == 0), rule=rule)
+            for method in ("cpl", "ppl", "ppl-exact"):
+                add("lam1", mname, spec, "heterogeneous", "dense", method,
+                    {**base, "lookahead": lookahead, "lam": 1.0}, rule=rule)
         for L in p["lookaheads"]:
             if L < T:
                 add(f"L{L}", mname, spec, "heterogeneous", "dense", "ppl",
                     {**base, "lookahead": int(L)})
         for flip in p["noise"]:
-            for method in ("cpl", "ppl", "ppl-det"):
+            for method in ("cpl", "ppl", "ppl-det", "ppl-exact"):
                 add(f"noise{flip}", mname, spec, "heterogeneous", "dense", method,
                     {**base, "lookahead": lookahead}, flip=float(flip))
     write_config(out, {"study": "ppl-tabular", "preset": preset, **p, "alpha": ALPHA,
@@ -245,21 +268,28 @@ def run_ppl_tabular(preset: str, out: Path, quiet: bool = False, workers: int | 
     res = run_jobs(jobs, out, workers or default_workers(), not quiet, "ppl-tabular")
 
     results: dict = {"preset": preset, "seeds": seeds, "T": T, "M": M, "lookahead": lookahead,
-                     "metric": "normalised exact return (uniform 0, pi* 1), mean ± 95% t-CI",
+                     "metric": "normalised exact MaxEnt return (uniform 0, pi* 1), mean ± 95% "
+                               "t-CI",
                      "mdps": {}}
     rows = []
-    for tag, mname, kind, pairing, method, cfg, flip, key in cells:
-        entry = results["mdps"].setdefault(mname, {"main": {}, "lookahead": {}, "noise": {}})
+    for tag, rule, mname, kind, pairing, method, cfg, flip, key in cells:
+        entry = results["mdps"].setdefault(mname, {"main": {}, "lookahead": {}, "noise": {},
+                                                   "lambda1": {}})
         r = res[key]
         cell = {k: dict(zip(("mean", "ci95"), _ci(r[k]), strict=True)) | {"per_seed": r[k].tolist()}
-                for k in ("normalized_return", "kl_star", "worst_action_mass")}
+                for k in ("normalized_soft_return", "normalized_return", "kl_star",
+                          "worst_action_mass")}
         if tag == "main":
-            entry["main"].setdefault(kind, {}).setdefault(pairing, {})[method] = cell
+            entry["main"].setdefault(rule, {}).setdefault(kind, {}).setdefault(
+                pairing, {})[method] = cell
+        elif tag == "lam1":
+            entry["lambda1"].setdefault(rule, {})[method] = cell
         elif tag.startswith("L"):
             entry["lookahead"][str(cfg["lookahead"])] = cell
         else:
             entry["noise"].setdefault(method, {})[str(flip)] = cell
-        rows.append({"study": tag, "mdp": mname, "kind": kind, "pairing": pairing,
+        rows.append({"study": tag, "labels": rule, "mdp": mname, "kind": kind,
+                     "pairing": pairing,
                      "method": method, "lookahead": cfg["lookahead"], "flip": flip,
                      **{f"{k}_mean": cell[k]["mean"] for k in cell},
                      **{f"{k}_ci95": cell[k]["ci95"] for k in cell}})
@@ -271,7 +301,7 @@ def run_ppl_tabular(preset: str, out: Path, quiet: bool = False, workers: int | 
     return results
 
 
-def _fmt(cell: dict, key: str = "normalized_return") -> str:
+def _fmt(cell: dict, key: str = "normalized_soft_return") -> str:
     return f"{cell[key]['mean']:.3f} ± {cell[key]['ci95']:.3f}"
 
 
@@ -281,21 +311,36 @@ def _table(results: dict, p: dict) -> str:
              f"L = {results['lookahead']})", "", results["metric"] + ".", ""]
     cols = [(k, pr) for k in KINDS for pr in ("dense", "sparse")]
     for mname, entry in results["mdps"].items():
-        for key, title in (("normalized_return", "normalised return"),
-                           ("kl_star", "KL(pi* || pi-hat), pi*-occupancy weighted"),
-                           ("worst_action_mass", "mass on the worst behaviour's action")):
-            lines += [f"## {mname}: {title}", "",
-                      "| method | " + " | ".join(f"{k} {pr}" for k, pr in cols) + " |",
-                      "|---|" + "---|" * len(cols)]
-            for method in METHODS:
-                lines.append(f"| {LABELS[method]} | " + " | ".join(
-                    _fmt(entry["main"][k][pr][method], key) for k, pr in cols) + " |")
+        for rule in RULES:
+            for key, title in (("normalized_soft_return", "normalised MaxEnt (soft) return"),
+                               ("normalized_return", "normalised return (entropy-free)"),
+                               ("kl_star", "KL(pi* || pi-hat), pi*-occupancy weighted"),
+                               ("worst_action_mass", "mass on the worst behaviour's action")):
+                lines += [f"## {mname}, {rule} labels: {title}", "",
+                          "| method | " + " | ".join(f"{k} {pr}" for k, pr in cols) + " |",
+                          "|---|" + "---|" * len(cols)]
+                for method in METHODS:
+                    lines.append(f"| {LABELS[method]} | " + " | ".join(
+                        _fmt(entry["main"][rule][k][pr][method], key) for k, pr in cols)
+                        + " |")
+                lines.append("")
+            lines += [f"## {mname}, {rule} labels: lambda 0.5 vs 1 (heterogeneous dense), "
+                      "normalised soft return / KL", "", "| method | λ = 0.5 | λ = 1 |",
+                      "|---|---|---|"]
+            for method, cell in entry["lambda1"][rule].items():
+                half = entry["main"][rule]["heterogeneous"]["dense"][method]
+                lines.append(f"| {LABELS[method]} | {_fmt(half)} / {_fmt(half, 'kl_star')} | "
+                             f"{_fmt(cell)} / {_fmt(cell, 'kl_star')} |")
             lines.append("")
-        lines += [f"## {mname}: PPL look-ahead L (heterogeneous dense), normalised return", "",
+        lines += [f"## {mname}: PPL look-ahead L (heterogeneous dense, deterministic labels), "
+                  "normalised soft return",
+                  "",
                   "| L | " + " | ".join(entry["lookahead"]) + " |",
                   "|---|" + "---|" * len(entry["lookahead"]),
                   "| PPL | " + " | ".join(_fmt(c) for c in entry["lookahead"].values()) + " |",
-                  "", f"## {mname}: label noise (heterogeneous dense), normalised return", ""]
+                  "", f"## {mname}: label noise (heterogeneous dense, deterministic labels "
+                  "flipped), normalised soft return",
+                  ""]
         flips = list(next(iter(entry["noise"].values())))
         lines += ["| method | " + " | ".join(f"flip {f}" for f in flips) + " |",
                   "|---|" + "---|" * len(flips)]
@@ -313,20 +358,23 @@ def _figure(results: dict, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = list(results["mdps"])
-    fig, axes = plt.subplots(1, len(names), figsize=(6 * len(names), 3.5), squeeze=False)
+    fig, axes = plt.subplots(len(RULES), len(names), figsize=(6 * len(names), 3.4 * len(RULES)),
+                             squeeze=False)
     cols = [(k, pr) for k in KINDS for pr in ("dense", "sparse")]
     width = 0.8 / len(METHODS)
-    for ax, mname in zip(axes[0], names, strict=True):
-        main = results["mdps"][mname]["main"]
-        for i, method in enumerate(METHODS):
-            m = [main[k][pr][method]["normalized_return"]["mean"] for k, pr in cols]
-            e = [main[k][pr][method]["normalized_return"]["ci95"] for k, pr in cols]
-            ax.bar(np.arange(len(cols)) + i * width, m, width, yerr=e, label=LABELS[method])
-        ax.set_xticks(np.arange(len(cols)) + 0.4 - width / 2)
-        ax.set_xticklabels([f"{k[:6]}.\n{pr}" for k, pr in cols])
-        ax.set_ylabel("normalised return (π* = 1)")
-        ax.set_title(mname)
-        ax.axhline(0, color="k", lw=0.5)
+    for row, rule in enumerate(RULES):
+        for ax, mname in zip(axes[row], names, strict=True):
+            main = results["mdps"][mname]["main"][rule]
+            for i, method in enumerate(METHODS):
+                m = [main[k][pr][method]["normalized_soft_return"]["mean"] for k, pr in cols]
+                e = [main[k][pr][method]["normalized_soft_return"]["ci95"] for k, pr in cols]
+                ax.bar(np.arange(len(cols)) + i * width, m, width, yerr=e, label=LABELS[method])
+            ax.set_xticks(np.arange(len(cols)) + 0.4 - width / 2)
+            ax.set_xticklabels([f"{k[:6]}.\n{pr}" for k, pr in cols])
+            ax.set_ylabel("normalised soft return (π* = 1)")
+            ax.set_title(f"{mname}, {rule} labels")
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_ylim(bottom=max(-1.0, ax.get_ylim()[0]))
     axes[0][0].legend(fontsize=7)
     save_figure(fig, out / "table5_2_tabular.png")
     plt.close(fig)

@@ -381,6 +381,37 @@ def ppl_logits(
     return alpha * (logp_pos.sum(-1) - lam * logp_neg.sum(-1) + reg)
 
 
+def regret_logits(
+    logp_pos: torch.Tensor,
+    logp_neg: torch.Tensor,
+    seqkl_pos: torch.Tensor,
+    seqkl_neg: torch.Tensor,
+    lam: float = 1.0,
+    alpha: float = 1.0,
+) -> torch.Tensor:
+    """The exact regret-based logit of §5.2.2 / Eq. 5.3 with pi_psi in the place of pi*:
+
+    alpha * sum_t [(logp_pos_t - D-bar_pos_t) - lam (logp_neg_t - D-bar_neg_t)],
+
+    where D-bar_*[b, t] = D-bar(pi_label || pi_psi; s_t, a_t) is the *sequential* forward KL
+    of Thm 5.2.4 (discounted, over the label policy's own rollouts, not truncated to the
+    segment). It needs the dynamics, so only an exact testbed can compute it; it is the model
+    the practical look-ahead of :func:`ppl_logits` approximates, and under regret labels it is
+    correctly specified (its maximiser is pi*).
+
+    Args:
+        logp_pos, logp_neg: (B, T) log pi_psi of the taken actions.
+        seqkl_pos, seqkl_neg: (B, T) D-bar at each step of each segment.
+    Returns:
+        (B,) logits of P(first > second).
+    """
+    _segments("logp_pos, logp_neg, seqkl_pos, seqkl_neg", logp_pos, logp_neg, seqkl_pos,
+              seqkl_neg)
+    _nonnegative(lam, "lam")
+    _positive(alpha, "alpha")
+    return alpha * ((logp_pos - seqkl_pos).sum(-1) - lam * (logp_neg - seqkl_neg).sum(-1))
+
+
 def ppl_deterministic_logits(
     logp_pos: torch.Tensor,
     logp_neg: torch.Tensor,

@@ -9,7 +9,10 @@ and KL terms from the table and draws minibatches.
 Methods (App. C.3): ``bc`` (all segments), ``sft`` (preferred segments), ``cpl`` (CPL(lambda),
 Eq. 5.1), ``dpo`` (reference = the behaviour-cloning policy of the run's segments, add-one
 smoothed), ``ppl`` (PPL(lambda, L), exact categorical KL from the policy labels) and
-``ppl-det`` (deterministic pseudo-labels, Alg. 4 lines 4-5).
+``ppl-det`` (deterministic pseudo-labels, Alg. 4 lines 4-5); and, only possible on an exact
+testbed, ``ppl-exact``: the regret model itself (:func:`~distalign.preference.losses.
+regret_logits`), with the sequential KL D-bar(pi_b || pi_psi) of Thm 5.2.4 solved exactly (and
+differentiably) from the dynamics for every behaviour policy.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import torch
 from distalign.errors import require
 from distalign.preference import losses as L
 
-METHODS = ("bc", "sft", "cpl", "dpo", "ppl", "ppl-det")
+METHODS = ("bc", "sft", "cpl", "dpo", "ppl", "ppl-det", "ppl-exact")
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,26 @@ class StackedData:
     pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # sparse
     scores: np.ndarray | None = None  # dense: (R, M) segment scores (higher preferred)
     flip: float = 0.0  # dense: probability of a flipped label (label noise)
+    label_rule: str = "deterministic"  # dense: or "bt-soft": y = sigma(score_i - score_j)
+    # only for ppl-exact: which behaviour policy made each segment, those policies, the model
+    behaviour_id: np.ndarray | None = None  # (R, M)
+    behaviours: np.ndarray | None = None  # (K, S, A)
+    P: np.ndarray | None = None  # (S, A, S)
+    gamma: float = 0.0
+
+
+def sequential_kl_table(P: torch.Tensor, gamma: float, behaviours: torch.Tensor,
+                        inv: torch.Tensor, logp: torch.Tensor) -> torch.Tensor:
+    """D-bar(pi_k || pi_psi; s, a) for every run, behaviour k, s, a: (R, K, S, A).
+
+    Thm 5.2.4's series solved as in ``envs.finite.sequential_kl`` (d = (I - gamma P_k)^-1 KL_k,
+    D-bar = gamma P d) but in torch, so that gradients reach pi_psi = softmax(theta);
+    ``inv`` = (I - gamma P_k)^-1 (K, S, S) does not depend on pi_psi and is precomputed."""
+    ent = torch.where(behaviours > 0, behaviours * torch.log(behaviours.clamp_min(1e-300)),
+                      torch.zeros_like(behaviours)).sum(-1)  # (K, S)
+    kl = ent[None] - torch.einsum("ksa,rsa->rks", behaviours, logp)
+    d = torch.einsum("kst,rkt->rks", inv, kl)
+    return gamma * torch.einsum("sat,rkt->rksa", P, d)
 
 
 def bc_reference(obs: np.ndarray, actions: np.ndarray, S: int, A: int) -> np.ndarray:
@@ -78,8 +101,9 @@ def bc_reference(obs: np.ndarray, actions: np.ndarray, S: int, A: int) -> np.nda
 
 def _draw_pairs(data: StackedData, rng: np.random.Generator, batch: int):
     """(first, second, y) of shape (R, B): fixed sparse pairs resampled, or dense pairs drawn
-    uniformly (i != j) and labelled deterministically by the scores (ties 1/2), with labels
-    flipped w.p. ``flip``; the preferred segment is put first (CPL/PPL are asymmetric)."""
+    uniformly (i != j) and labelled by the scores (deterministically, ties 1/2, or by the
+    Bradley-Terry probability), with labels flipped w.p. ``flip``; the more-likely-preferred
+    segment is put first (CPL/PPL are asymmetric)."""
     R, M = data.obs.shape[:2]
     if data.pairs is not None:
         first, second, y = data.pairs
@@ -89,7 +113,10 @@ def _draw_pairs(data: StackedData, rng: np.random.Generator, batch: int):
     i = rng.integers(0, M, size=(R, batch))
     j = (i + rng.integers(1, M, size=(R, batch))) % M
     si, sj = np.take_along_axis(data.scores, i, 1), np.take_along_axis(data.scores, j, 1)
-    y = np.where(si > sj, 1.0, np.where(si < sj, 0.0, 0.5))
+    if data.label_rule == "bt-soft":  # the Bradley-Terry probability of §5.2.2 itself
+        y = 1.0 / (1.0 + np.exp(-(si - sj)))
+    else:
+        y = np.where(si > sj, 1.0, np.where(si < sj, 0.0, 0.5))
     if data.flip > 0:
         flip = rng.random((R, batch)) < data.flip
         y = np.where(flip, 1.0 - y, y)
@@ -113,6 +140,15 @@ def train_tabular(cfg: TabularConfig, data: StackedData, S: int, A: int, seed: i
     ref = None
     if cfg.method == "dpo":
         ref = torch.as_tensor(np.log(bc_reference(data.obs, data.actions, S, A)))
+    exact = None
+    if cfg.method == "ppl-exact":
+        require(data.behaviours is not None and data.P is not None
+                and data.behaviour_id is not None,
+                "ppl-exact needs the behaviour policies, their segment ids and the dynamics")
+        Pk = np.einsum("ksa,sat->kst", data.behaviours, data.P)
+        inv = np.linalg.inv(np.eye(S)[None] - data.gamma * Pk)
+        exact = (torch.as_tensor(data.P), torch.as_tensor(data.behaviours),
+                 torch.as_tensor(inv), torch.as_tensor(data.behaviour_id))
     for _ in range(cfg.steps):
         logp_all = torch.log_softmax(theta, -1)  # (R, S, A)
         if cfg.method == "bc":
@@ -128,8 +164,17 @@ def train_tabular(cfg: TabularConfig, data: StackedData, S: int, A: int, seed: i
             if cfg.method == "sft":
                 loss = L.sft_loss(torch.where((y >= 0.5)[..., None], lp1, lp2).reshape(-1, T))
             else:
-                logits = _logits(cfg, logp_all, (o1, a1, lp1), (o2, a2, lp2),
-                                 (labels[rr, f], labels[rr, s2]), ref, runs)
+                if exact is not None:
+                    Pt, beh, inv, bid = exact
+                    D = sequential_kl_table(Pt, data.gamma, beh, inv, logp_all)  # (R,K,S,A)
+                    d1 = D[runs, bid[rr, f][..., None], o1, a1]
+                    d2 = D[runs, bid[rr, s2][..., None], o2, a2]
+                    logits = L.regret_logits(lp1.reshape(-1, T), lp2.reshape(-1, T),
+                                             d1.reshape(-1, T), d2.reshape(-1, T),
+                                             lam=cfg.lam, alpha=cfg.alpha)
+                else:
+                    logits = _logits(cfg, logp_all, (o1, a1, lp1), (o2, a2, lp2),
+                                     (labels[rr, f], labels[rr, s2]), ref, runs)
                 loss = L.preference_loss(logits.reshape(-1), y.reshape(-1).double())
         opt.zero_grad()
         (loss * R).backward()  # mean over runs -> sum: each run keeps its own step size
