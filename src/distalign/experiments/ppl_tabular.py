@@ -133,7 +133,13 @@ def sample_segments(mdp: DiscountedMDP, gt: dict, kind: str, n: int, T: int,
 def make_data(mdp_spec: dict, kind: str, pairing: str, seeds: list[int], T: int, M: int,
               flip: float, out: Path | None, label_rule: str = "deterministic"
               ) -> tuple[StackedData, list[dict]]:
-    from distalign.preference.data import PreferenceSet, SegmentSet, save_dataset, sparse_pairs
+    from distalign.preference.data import (
+        PreferenceSet,
+        SegmentSet,
+        label_pairs,
+        save_dataset,
+        sparse_pairs,
+    )
 
     mdp = build_mdp(mdp_spec)
     gt = ground_truth(mdp)
@@ -149,8 +155,7 @@ def make_data(mdp_spec: dict, kind: str, pairing: str, seeds: list[int], T: int,
         if pairing == "sparse":
             first, second = sparse_pairs(n, rng)
             s1, s2 = seg["score"][first], seg["score"][second]
-            y = (1.0 / (1.0 + np.exp(-(s1 - s2))) if label_rule == "bt-soft"
-                 else np.where(s1 > s2, 1.0, np.where(s1 < s2, 0.0, 0.5)))
+            y = label_pairs(s1, s2, kind=label_rule)
             if flip > 0:
                 y = np.where(rng.random(y.size) < flip, 1.0 - y, y)
             swap = y < 0.5

@@ -25,6 +25,7 @@ import torch
 
 from distalign.errors import require
 from distalign.preference import losses as L
+from distalign.preference.data import label_pairs
 
 METHODS = ("bc", "sft", "cpl", "dpo", "ppl", "ppl-det", "ppl-exact")
 
@@ -113,10 +114,7 @@ def _draw_pairs(data: StackedData, rng: np.random.Generator, batch: int):
     i = rng.integers(0, M, size=(R, batch))
     j = (i + rng.integers(1, M, size=(R, batch))) % M
     si, sj = np.take_along_axis(data.scores, i, 1), np.take_along_axis(data.scores, j, 1)
-    if data.label_rule == "bt-soft":  # the Bradley-Terry probability of §5.2.2 itself
-        y = 1.0 / (1.0 + np.exp(-(si - sj)))
-    else:
-        y = np.where(si > sj, 1.0, np.where(si < sj, 0.0, 0.5))
+    y = label_pairs(si.ravel(), sj.ravel(), kind=data.label_rule).reshape(si.shape)
     if data.flip > 0:
         flip = rng.random((R, batch)) < data.flip
         y = np.where(flip, 1.0 - y, y)
