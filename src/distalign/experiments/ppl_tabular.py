@@ -259,6 +259,9 @@ def run_ppl_tabular(preset: str, out: Path, quiet: bool = False, workers: int | 
             for method in ("cpl", "ppl", "ppl-exact"):
                 add("lam1", mname, spec, "heterogeneous", "dense", method,
                     {**base, "lookahead": lookahead, "lam": 1.0}, rule=rule)
+            for lam in (0.5, 1.0):  # PPL with the regret's own weights gamma^l, L = T - 1
+                add(f"disc{lam}", mname, spec, "heterogeneous", "dense", "ppl",
+                    {**base, "lookahead": T - 1, "lam": lam, "discounted": True}, rule=rule)
         for L in p["lookaheads"]:
             if L < T:
                 add(f"L{L}", mname, spec, "heterogeneous", "dense", "ppl",
@@ -289,6 +292,8 @@ def run_ppl_tabular(preset: str, out: Path, quiet: bool = False, workers: int | 
                 pairing, {})[method] = cell
         elif tag == "lam1":
             entry["lambda1"].setdefault(rule, {})[method] = cell
+        elif tag.startswith("disc"):
+            entry.setdefault("discounted", {}).setdefault(rule, {})[str(cfg["lam"])] = cell
         elif tag.startswith("L"):
             entry["lookahead"][str(cfg["lookahead"])] = cell
         else:
@@ -336,6 +341,11 @@ def _table(results: dict, p: dict) -> str:
                 half = entry["main"][rule]["heterogeneous"]["dense"][method]
                 lines.append(f"| {LABELS[method]} | {_fmt(half)} / {_fmt(half, 'kl_star')} | "
                              f"{_fmt(cell)} / {_fmt(cell, 'kl_star')} |")
+            disc = entry.get("discounted", {}).get(rule, {})
+            if disc:
+                lines.append(f"| PPL, look-ahead weights γ^l, L = T−1 | "
+                             f"{_fmt(disc['0.5'])} / {_fmt(disc['0.5'], 'kl_star')} | "
+                             f"{_fmt(disc['1.0'])} / {_fmt(disc['1.0'], 'kl_star')} |")
             lines.append("")
         lines += [f"## {mname}: PPL look-ahead L (heterogeneous dense, deterministic labels), "
                   "normalised soft return",

@@ -206,8 +206,14 @@ def lookahead_weights(
     per_step: bool = False,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
+    discount: float | None = None,
 ) -> torch.Tensor:
     """Weights of the L-step look-ahead average (1/L) sum_{l=1}^L x_{t+l} (§5.2.3, App. C.3).
+
+    With ``discount = gamma`` the weights are gamma^l instead of 1/L: the truncated discounted
+    sum sum_{l=1}^L gamma^l x_{t+l} that Thm 5.2.4's sequential KL actually is (not in the
+    text, which normalises by 1/L; an option to test that normalisation). Only with
+    ``boundary="zero"``.
 
     The sequential KL of Thm 5.2.4 is an infinite discounted sum along a rollout from
     (s_t, a_t); §5.2.3 truncates it to L undiscounted steps, divides by L and reuses the
@@ -247,6 +253,14 @@ def lookahead_weights(
     if L == 0:
         return torch.zeros((T, T) if per_step else (T,), dtype=dtype, device=device)
     j = torch.arange(T, device=device)
+    if discount is not None:
+        require(0.0 < discount <= 1.0, f"discount must be in (0, 1], got {discount}")
+        require(boundary == "zero", "a discounted look-ahead is only defined with boundary zero")
+        lag = j[None, :] - j[:, None]
+        W = torch.where((lag >= 1) & (lag <= L), torch.tensor(float(discount), dtype=dtype,
+                                                              device=device) ** lag.to(dtype),
+                        torch.zeros((), dtype=dtype, device=device))
+        return W if per_step else W.sum(0)
     if not per_step and boundary == "zero":
         return torch.clamp(j, max=L).to(dtype) / L  # closed form, exact
     t = j[:, None]
@@ -263,6 +277,7 @@ def contrastive_kl(
     lam: float = 1.0,
     L: int = 1,
     boundary: str = "zero",
+    discount: float | None = None,
 ) -> torch.Tensor:
     """Contrastive KL regularisation R summed over the segment (§5.2.3, App. C.3 PPL(lambda)).
 
@@ -280,7 +295,8 @@ def contrastive_kl(
     """
     _B, T = _segments("kl_pos, kl_neg", kl_pos, kl_neg)
     _nonnegative(lam, "lam")
-    w = lookahead_weights(T, L, boundary, dtype=kl_pos.dtype, device=kl_pos.device)
+    w = lookahead_weights(T, L, boundary, dtype=kl_pos.dtype, device=kl_pos.device,
+                          discount=discount)
     return ((lam * kl_neg - kl_pos) * w).sum(-1)
 
 
@@ -350,6 +366,7 @@ def ppl_logits(
     L: int = 1,
     alpha: float = 1.0,
     boundary: str = "zero",
+    discount: float | None = None,
 ) -> torch.Tensor:
     """PPL(lambda) logit (App. C.3; the negative-regret model of Eq. 5.3 and §5.2.3).
 
@@ -377,7 +394,7 @@ def ppl_logits(
     cpl = cpl_logits(logp_pos, logp_neg, lam=lam, alpha=alpha)
     if L == 0:
         return cpl
-    reg = contrastive_kl(kl_pos, kl_neg, lam=lam, L=L, boundary=boundary)
+    reg = contrastive_kl(kl_pos, kl_neg, lam=lam, L=L, boundary=boundary, discount=discount)
     return alpha * (logp_pos.sum(-1) - lam * logp_neg.sum(-1) + reg)
 
 

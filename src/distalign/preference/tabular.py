@@ -43,6 +43,7 @@ class TabularConfig:
     lookahead: int = 4  # L of the contrastive KL
     boundary: str = "zero"
     dpo_beta: float = 0.1
+    discounted: bool = False  # ppl: weights gamma^l (the data's gamma) instead of 1/L
 
     def __post_init__(self) -> None:
         require(self.method in METHODS,
@@ -172,7 +173,8 @@ def train_tabular(cfg: TabularConfig, data: StackedData, S: int, A: int, seed: i
                                              lam=cfg.lam, alpha=cfg.alpha)
                 else:
                     logits = _logits(cfg, logp_all, (o1, a1, lp1), (o2, a2, lp2),
-                                     (labels[rr, f], labels[rr, s2]), ref, runs)
+                                     (labels[rr, f], labels[rr, s2]), ref, runs,
+                                     data.gamma if cfg.discounted else None)
                 loss = L.preference_loss(logits.reshape(-1), y.reshape(-1).double())
         opt.zero_grad()
         (loss * R).backward()  # mean over runs -> sum: each run keeps its own step size
@@ -181,7 +183,7 @@ def train_tabular(cfg: TabularConfig, data: StackedData, S: int, A: int, seed: i
         return torch.softmax(theta, -1).numpy()
 
 
-def _logits(cfg: TabularConfig, logp_all, first, second, label_pair, ref, runs):
+def _logits(cfg: TabularConfig, logp_all, first, second, label_pair, ref, runs, discount):
     """(R * B,) preference logits of the pair method for (first, second) = (obs, act, logp)."""
     (o1, a1, lp1), (o2, a2, lp2) = first, second
     R, B, T = lp1.shape
@@ -201,4 +203,5 @@ def _logits(cfg: TabularConfig, logp_all, first, second, label_pair, ref, runs):
     kl1 = L.categorical_kl(label_pair[0], logp_all[runs, o1])
     kl2 = L.categorical_kl(label_pair[1], logp_all[runs, o2])
     return L.ppl_logits(flat(lp1), flat(lp2), flat(kl1), flat(kl2), lam=cfg.lam,
-                        L=cfg.lookahead, alpha=cfg.alpha, boundary=cfg.boundary)
+                        L=cfg.lookahead, alpha=cfg.alpha, boundary=cfg.boundary,
+                        discount=discount)
