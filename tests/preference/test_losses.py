@@ -373,3 +373,14 @@ Q = torch.log(P)
 def test_bad_input_raises_user_error(call, match):
     with pytest.raises(UserError, match=match):
         call()
+
+
+def test_discounted_lookahead_weights_are_the_truncated_geometric_sums():
+    from distalign.preference.losses import lookahead_weights
+
+    T, L, g = 6, 3, 0.9
+    w = lookahead_weights(T, L, discount=g, dtype=torch.float64)
+    expected = [sum(g**lag for lag in range(1, min(j, L) + 1)) for j in range(T)]
+    assert torch.allclose(w, torch.tensor(expected, dtype=torch.float64))
+    with pytest.raises(UserError, match="boundary zero"):
+        lookahead_weights(T, L, boundary="mean", discount=g)
