@@ -1,0 +1,177 @@
+"""Offline preference learning with a Gaussian MLP policy (Tables C.1, C.3), on any dataset in
+the format of :mod:`distalign.preference.data` with continuous observations and actions.
+
+Protocol (the CPL reference implementation, which the dissertation follows):
+- a behaviour-cloning phase on every segment;
+- then the optimizer is reset, the learning rate is warmed up linearly, and the preference
+  loss of the chosen method is trained on minibatches of pairs.
+The policy is pi_psi(a|s) = N(mu_psi(s), sigma^2 I) with a fixed log sigma (-1.5 offline), and
+mu_psi is an MLP [256, 256] with ReLU. The mean is not squashed, because the recorded actions
+are the unclipped Gaussian samples whose density the labels describe.
+
+Methods: ``sft``, ``cpl`` (Eq. 5.1), ``ppl`` (exact Gaussian KL from the labels, App. C.3),
+``ppl-det`` (pseudo-labels: KL(delta_a || pi_psi) = -log pi_psi(a|s) up to a constant,
+Alg. 4 lines 4-5). P-IQL (a reward model plus IQL) is not here yet.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from distalign.errors import require
+from distalign.preference import losses as L
+from distalign.preference.data import DensePairs, PreferenceSet, SegmentSet, require_policy_labels
+
+METHODS = ("sft", "cpl", "ppl", "ppl-det")
+
+
+@dataclass(frozen=True)
+class GaussianConfig:
+    """Hyperparameters (defaults: Tables C.1 and C.3; the text is silent on the warm-up)."""
+
+    method: str = "ppl"
+    hidden: tuple[int, ...] = (256, 256)
+    log_std: float = -1.5
+    lr: float = 1e-4
+    batch: int = 96
+    bc_steps: int = 200_000
+    steps: int = 300_000  # preference steps after BC (Table C.1: 500k total, 200k BC)
+    warmup: int = 10_000  # linear LR warm-up after BC (CPL's reference code warms up too)
+    alpha: float = 0.1
+    lam: float = 0.5
+    lookahead: int = 4
+    boundary: str = "zero"
+    eval_every: int = 5_000
+
+    def __post_init__(self) -> None:
+        require(self.method in METHODS,
+                f"unknown method {self.method!r}; choose from {', '.join(METHODS)}")
+        require(self.lr > 0 and self.alpha > 0, "lr and alpha must be > 0")
+        require(self.batch >= 1 and self.bc_steps >= 0 and self.steps >= 0,
+                "batch must be >= 1 and step counts >= 0")
+        require(self.warmup >= 0 and self.eval_every >= 1, "warmup >= 0, eval_every >= 1")
+        require(self.lam >= 0 and self.lookahead >= 0, "lam and lookahead must be >= 0")
+        require(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+                "hidden sizes must be >= 1")
+
+    def replace(self, **kw) -> GaussianConfig:
+        return dataclasses.replace(self, **kw)
+
+
+class GaussianPolicy(nn.Module):
+    """mu_psi(s) by an MLP; a fixed log-std (not learned, Tables C.1/C.2)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], log_std: float):
+        super().__init__()
+        layers: list[nn.Module] = []
+        d = obs_dim
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        layers.append(nn.Linear(d, act_dim))
+        self.mean = nn.Sequential(*layers)
+        self.log_std = float(log_std)
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """log N(act; mu(obs), sigma^2 I), summed over the action axis: (..., )."""
+        mu = self.mean(obs)
+        var = math.exp(2 * self.log_std)
+        return (-0.5 * (act - mu) ** 2 / var - self.log_std
+                - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def kl_from(self, obs: torch.Tensor, label_mean: torch.Tensor,
+                label_log_std: torch.Tensor) -> torch.Tensor:
+        """Exact KL(pi_label(.|s) || pi_psi(.|s)) per step (App. C.3), entropy terms included."""
+        return L.gaussian_kl(label_mean, label_log_std, self.mean(obs), self.log_std)
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The mean action (evaluation) or a sample."""
+        with torch.no_grad():
+            mu = self.mean(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        if rng is None:
+            return mu
+        return mu + math.exp(self.log_std) * rng.standard_normal(mu.shape)
+
+
+def _pairs(source: DensePairs | PreferenceSet, rng: np.random.Generator, batch: int
+           ) -> PreferenceSet:
+    if isinstance(source, DensePairs):
+        return source.sample(rng, batch)
+    idx = rng.integers(0, len(source.first), size=batch)
+    return PreferenceSet(source.first[idx], source.second[idx], source.label[idx])
+
+
+def train_offline(segments: SegmentSet, pairs: DensePairs | PreferenceSet, cfg: GaussianConfig,
+                  seed: int, on_eval: Callable[[int, GaussianPolicy], None] | None = None
+                  ) -> GaussianPolicy:
+    """BC, then the preference loss; ``on_eval(step, policy)`` every ``eval_every`` steps.
+
+    ``step`` counts all gradient steps (BC included), as Fig. 5.5's x-axis does."""
+    require(not segments.discrete_actions and not segments.discrete_obs,
+            "the Gaussian learner needs continuous observations and actions")
+    if cfg.method == "ppl":
+        require_policy_labels(segments)
+        require(segments.label_kind == "gaussian",
+                f"PPL with a Gaussian learner needs Gaussian policy labels, got "
+                f"{segments.label_kind!r} (use method ppl-det for pseudo-labels)")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    # SegmentSet's arrays are read-only (validated once); torch wants writable memory
+    obs = torch.from_numpy(np.array(segments.obs, dtype=np.float32))
+    act = torch.from_numpy(np.array(segments.actions, dtype=np.float32))
+    M = obs.shape[0]
+    policy = GaussianPolicy(obs.shape[-1], act.shape[-1], cfg.hidden, cfg.log_std)
+    lab_mean = lab_log_std = None
+    if cfg.method == "ppl":
+        lab_mean = torch.from_numpy(np.array(segments.label_mean, dtype=np.float32))
+        lab_log_std = torch.from_numpy(np.array(segments.label_log_std, dtype=np.float32))
+
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    step = 0
+    for _ in range(cfg.bc_steps):
+        idx = torch.as_tensor(rng.integers(0, M, size=cfg.batch))
+        loss = L.bc_loss(policy.log_prob(obs[idx], act[idx]))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        if on_eval is not None and step % cfg.eval_every == 0:
+            on_eval(step, policy)
+
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)  # reset after BC
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: min(1.0, (k + 1) / cfg.warmup) if cfg.warmup else 1.0)
+    for _ in range(cfg.steps):
+        ps = _pairs(pairs, rng, cfg.batch)
+        f, s2 = torch.as_tensor(ps.first), torch.as_tensor(ps.second)
+        y = torch.as_tensor(ps.label, dtype=torch.float32)
+        lp1, lp2 = policy.log_prob(obs[f], act[f]), policy.log_prob(obs[s2], act[s2])
+        if cfg.method == "sft":
+            loss = L.sft_loss(torch.where((y >= 0.5)[:, None], lp1, lp2))
+        elif cfg.method == "cpl":
+            loss = L.preference_loss(L.cpl_logits(lp1, lp2, lam=cfg.lam, alpha=cfg.alpha), y)
+        elif cfg.method == "ppl-det":
+            loss = L.preference_loss(L.ppl_deterministic_logits(
+                lp1, lp2, lam=cfg.lam, L=cfg.lookahead, alpha=cfg.alpha,
+                boundary=cfg.boundary), y)
+        else:
+            kl1 = policy.kl_from(obs[f], lab_mean[f], lab_log_std[f])
+            kl2 = policy.kl_from(obs[s2], lab_mean[s2], lab_log_std[s2])
+            loss = L.preference_loss(L.ppl_logits(lp1, lp2, kl1, kl2, lam=cfg.lam,
+                                                  L=cfg.lookahead, alpha=cfg.alpha,
+                                                  boundary=cfg.boundary), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        step += 1
+        if on_eval is not None and step % cfg.eval_every == 0:
+            on_eval(step, policy)
+    return policy

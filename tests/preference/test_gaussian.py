@@ -1,0 +1,74 @@
+"""The Gaussian offline learner on a synthetic continuous task with exact Gaussian labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from distalign.errors import UserError
+from distalign.preference.data import DensePairs, Labeler, SegmentSet
+from distalign.preference.gaussian import GaussianConfig, GaussianPolicy, train_offline
+
+W = np.array([[0.8, -0.5], [0.3, 0.9]])
+
+
+def expert(obs):
+    return np.tanh(obs @ W)
+
+
+def _dataset(rng, M=96, T=8):
+    """Half the segments from a near-expert Gaussian, half from a biased one; per-step scores
+    -||a - mu*(s)||^2 play the role of the regret."""
+    obs = rng.normal(size=(M, T, 2)).astype(np.float32)
+    mean = expert(obs)
+    bias = np.where(np.arange(M)[:, None, None] < M // 2, 0.0, 0.8)
+    label_mean = (mean + bias).astype(np.float32)
+    log_std = np.full_like(label_mean, np.log(0.3))
+    actions = (label_mean + 0.3 * rng.normal(size=label_mean.shape)).astype(np.float32)
+    score = -((actions - mean) ** 2).sum(-1)
+    return SegmentSet(obs=obs, actions=actions, label_kind="gaussian", label_mean=label_mean,
+                      label_log_std=log_std.astype(np.float32),
+                      behaviour_id=(np.arange(M) >= M // 2).astype(np.int64),
+                      behaviour_names=("good", "biased"), scores={"regret": -score})
+
+
+def _expert_loglik(policy, rng):
+    obs = rng.normal(size=(512, 2)).astype(np.float32)
+    with torch.no_grad():
+        return policy.log_prob(torch.as_tensor(obs),
+                               torch.as_tensor(expert(obs), dtype=torch.float32)).mean().item()
+
+
+@pytest.mark.parametrize("method", ["ppl", "cpl", "ppl-det", "sft"])
+def test_preference_training_moves_towards_the_expert(method):
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    seg = _dataset(rng)
+    pairs = DensePairs(seg, Labeler(scorer="regret"))
+    cfg = GaussianConfig(method=method, hidden=(32, 32), bc_steps=0, steps=300, warmup=20,
+                         lr=3e-3, batch=32, lookahead=2, eval_every=100)
+    untrained = GaussianPolicy(2, 2, (32, 32), -1.5)
+    evals = []
+    policy = train_offline(seg, pairs, cfg, seed=0, on_eval=lambda k, p: evals.append(k))
+    assert evals == [100, 200, 300]
+    assert _expert_loglik(policy, rng) > _expert_loglik(untrained, rng) + 1.0
+
+
+def test_gaussian_kl_term_is_zero_for_the_learner_itself():
+    policy = GaussianPolicy(2, 2, (8,), -1.0)
+    obs = torch.randn(5, 3, 2)
+    with torch.no_grad():
+        kl = policy.kl_from(obs, policy.mean(obs), torch.full((5, 3, 2), -1.0))
+    assert torch.allclose(kl, torch.zeros(5, 3), atol=1e-6)
+
+
+def test_ppl_refuses_missing_or_wrong_labels():
+    rng = np.random.default_rng(1)
+    seg = _dataset(rng)
+    bare = SegmentSet(obs=seg.obs, actions=seg.actions, scores=dict(seg.scores))
+    with pytest.raises(UserError, match="policy labels"):
+        train_offline(bare, DensePairs(bare, Labeler(scorer="regret")),
+                      GaussianConfig(steps=1, bc_steps=0), 0)
+    with pytest.raises(UserError, match="unknown method"):
+        GaussianConfig(method="p-iql")
