@@ -150,8 +150,8 @@ def train_offline(segments: SegmentSet, pairs: DensePairs | PreferenceSet, cfg: 
         opt, lambda k: min(1.0, (k + 1) / cfg.warmup) if cfg.warmup else 1.0)
     for _ in range(cfg.steps):
         ps = _pairs(pairs, rng, cfg.batch)
-        f, s2 = torch.as_tensor(ps.first), torch.as_tensor(ps.second)
-        y = torch.as_tensor(ps.label, dtype=torch.float32)
+        f, s2 = torch.from_numpy(np.array(ps.first)), torch.from_numpy(np.array(ps.second))
+        y = torch.from_numpy(np.array(ps.label, dtype=np.float32))
         lp1, lp2 = policy.log_prob(obs[f], act[f]), policy.log_prob(obs[s2], act[s2])
         if cfg.method == "sft":
             loss = L.sft_loss(torch.where((y >= 0.5)[:, None], lp1, lp2))
