@@ -81,7 +81,10 @@ class GaussianPolicy(nn.Module):
 
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """log N(act; mu(obs), sigma^2 I), summed over the action axis: (..., )."""
-        mu = self.mean(obs)
+        return self.log_prob_at(self.mean(obs), act)
+
+    def log_prob_at(self, mu: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """The same from a precomputed mean (PPL needs mu for both terms: one forward pass)."""
         var = math.exp(2 * self.log_std)
         return (-0.5 * (act - mu) ** 2 / var - self.log_std
                 - 0.5 * math.log(2 * math.pi)).sum(-1)
@@ -152,7 +155,8 @@ def train_offline(segments: SegmentSet, pairs: DensePairs | PreferenceSet, cfg: 
         ps = _pairs(pairs, rng, cfg.batch)
         f, s2 = torch.from_numpy(np.array(ps.first)), torch.from_numpy(np.array(ps.second))
         y = torch.from_numpy(np.array(ps.label, dtype=np.float32))
-        lp1, lp2 = policy.log_prob(obs[f], act[f]), policy.log_prob(obs[s2], act[s2])
+        mu1, mu2 = policy.mean(obs[f]), policy.mean(obs[s2])
+        lp1, lp2 = policy.log_prob_at(mu1, act[f]), policy.log_prob_at(mu2, act[s2])
         if cfg.method == "sft":
             loss = L.sft_loss(torch.where((y >= 0.5)[:, None], lp1, lp2))
         elif cfg.method == "cpl":
@@ -162,8 +166,8 @@ def train_offline(segments: SegmentSet, pairs: DensePairs | PreferenceSet, cfg: 
                 lp1, lp2, lam=cfg.lam, L=cfg.lookahead, alpha=cfg.alpha,
                 boundary=cfg.boundary), y)
         else:
-            kl1 = policy.kl_from(obs[f], lab_mean[f], lab_log_std[f])
-            kl2 = policy.kl_from(obs[s2], lab_mean[s2], lab_log_std[s2])
+            kl1 = L.gaussian_kl(lab_mean[f], lab_log_std[f], mu1, policy.log_std)
+            kl2 = L.gaussian_kl(lab_mean[s2], lab_log_std[s2], mu2, policy.log_std)
             loss = L.preference_loss(L.ppl_logits(lp1, lp2, kl1, kl2, lam=cfg.lam,
                                                   L=cfg.lookahead, alpha=cfg.alpha,
                                                   boundary=cfg.boundary), y)
