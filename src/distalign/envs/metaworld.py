@@ -1,0 +1,521 @@
+"""MetaWorld (v3) environments and labelled behaviour policies for chapter 5's offline data.
+
+Chapter 5 evaluates policy-labeled preference learning (PPL) on six MetaWorld tasks
+(App. C.4.2: Bin-Picking, Button-Press, Door-Open, Drawer-Open, Plate-Slide, Sweep-Into).
+The offline datasets follow CPL's generation protocol (§5.3.1, App. C.4.4): goal-observable
+states, a fresh random goal/object placement at every reset, 250-step episodes that are *not*
+cut at success, and behaviour policies of about 20% and 50% success whose per-step action
+density is known (PPL's "policy label").  This module is the environment layer only:
+
+* :func:`make_env` - one goal-observable, seeded, 250-step environment (gymnasium API);
+* :func:`get_state` / :func:`set_state` - a faithful snapshot of everything the next steps
+  depend on (MetaWorld's own ``get_env_state`` keeps only ``qpos``/``qvel``);
+* :class:`ExpertPolicy`, :class:`NoisyExpert` - the scripted ``metaworld.policies`` expert
+  and its Gaussian perturbation ``a ~ N(mu(s), sigma^2 I)`` whose label ``(mu(s), log sigma)``
+  is the exact density of the recorded action;
+* :func:`rollout`, :func:`success_rate`, :func:`calibrate`, :func:`calibration_table` -
+  episodes with labels, and the sigma that gives a target success rate.
+
+The dissertation's suboptimal policies are noisy SAC checkpoints (App. C.4.4); we have no
+checkpoints, so the noisy scripted expert stands in for them: what PPL needs from a behaviour
+policy is a known density and a controllable success rate, and both hold exactly here.
+
+MetaWorld is optional: it is imported lazily, so ``import distalign.envs.metaworld`` works
+without it and every entry point raises one :class:`UserError` telling how to install it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+
+from distalign.errors import UserError, require
+
+MISSING_MESSAGE = "MetaWorld is not installed: pip install 'distalign[metaworld]'"
+
+EPISODE_LENGTH = 250
+"""CPL's and the dissertation's horizon (App. C.4.4: "each lasting 250 steps")."""
+
+TASKS: dict[str, tuple[str, str]] = {
+    "bin-picking-v3": ("SawyerBinPickingEnvV3", "SawyerBinPickingV3Policy"),
+    "button-press-v3": ("SawyerButtonPressEnvV3", "SawyerButtonPressV3Policy"),
+    "door-open-v3": ("SawyerDoorEnvV3", "SawyerDoorOpenV3Policy"),
+    "drawer-open-v3": ("SawyerDrawerOpenEnvV3", "SawyerDrawerOpenV3Policy"),
+    "plate-slide-v3": ("SawyerPlateSlideEnvV3", "SawyerPlateSlideV3Policy"),
+    "sweep-into-v3": ("SawyerSweepIntoGoalEnvV3", "SawyerSweepIntoV3Policy"),
+}
+"""App. C.4.2's six tasks: name -> (class in ``metaworld.envs``, class in ``metaworld.policies``).
+
+The dissertation used the v2 tasks; MetaWorld 3 ships only v3, the maintained successor of the
+same scenes and scripted policies.
+"""
+
+ACTION_DIM = 4
+
+
+def _metaworld() -> Any:
+    """Import MetaWorld on first use, turning its absence into one readable error."""
+    try:
+        import metaworld
+        import metaworld.envs
+        import metaworld.policies
+    except ImportError:
+        raise UserError(MISSING_MESSAGE) from None
+    return metaworld
+
+
+def resolve_task(task: str) -> str:
+    """Canonical task name; accepts ``"button-press"`` for ``"button-press-v3"``."""
+    require(isinstance(task, str), f"task must be a string, got {task!r}")
+    name = task if task.endswith("-v3") else f"{task}-v3"
+    require(name in TASKS, f"unknown MetaWorld task {task!r}; choose one of: "
+            + ", ".join(TASKS))
+    return name
+
+
+def _env_class(task: str) -> type:
+    return getattr(_metaworld().envs, TASKS[resolve_task(task)][0])
+
+
+def _policy_class(task: str) -> type:
+    return getattr(_metaworld().policies, TASKS[resolve_task(task)][1])
+
+
+# --------------------------------------------------------------------------------------------
+# Environment
+# --------------------------------------------------------------------------------------------
+
+
+class GoalObservableMetaWorld(gym.Wrapper):
+    """A MetaWorld v3 task configured the way CPL's offline data needs it (§5.3.1).
+
+    * Goal observable, random goal every reset: ``_partially_observable = False`` and
+      ``_freeze_rand_vec = False`` as in CPL's wrapper, set before any observation is made,
+      *and* the cached observation space rebuilt (see :func:`make_env` for why that matters).
+    * Seeded: ``seeded_rand_vec = True`` draws goal/object placements from the env's own
+      ``np_random`` (seeded by :func:`make_env` or ``reset(seed=...)``) instead of NumPy's
+      global generator, which MetaWorld uses otherwise.
+    * No termination on success; truncation exactly at ``episode_length`` (App. C.4.4 keeps
+      the raw 250-step episodes, unlike CPL's reference code which cut them after success).
+    * Actions are clipped to ``[-1, 1]^4`` before they reach MetaWorld.  MetaWorld clips the
+      xyz part itself and MuJoCo's ``ctrlrange`` clamps the gripper, but the reward functions
+      receive the raw action; clipping here makes dynamics and reward see one action.
+      Policies may therefore record unclipped actions (their labels are densities of the
+      pre-clip action, see :class:`NoisyExpert`).
+    * ``info["success"]`` is a ``bool``.
+    """
+
+    def __init__(self, env: gym.Env, task: str, episode_length: int) -> None:
+        super().__init__(env)
+        self.task = task
+        self.episode_length = episode_length
+        self.t = 0
+        self._needs_reset = True
+        self.observation_space = env.observation_space
+        self.action_space = env.action_space
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is not None:
+            self.env.unwrapped.seed(int(seed))
+        obs, info = self.env.reset()
+        self.t = 0
+        self._needs_reset = False
+        return obs, dict(info)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step() (and after an episode is truncated)")
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
+        obs, reward, _terminated, _truncated, info = self.env.step(a)
+        self.t += 1
+        truncated = self.t >= self.episode_length
+        self._needs_reset = truncated
+        info = dict(info)
+        info["success"] = bool(info.get("success", 0.0) > 0.0)
+        return obs, float(reward), False, truncated, info
+
+
+def make_env(task: str, seed: int, episode_length: int = EPISODE_LENGTH) -> GoalObservableMetaWorld:
+    """A goal-observable MetaWorld task with a new random goal each reset, seeded by ``seed``.
+
+    Construction goes straight through the task class in ``metaworld.envs`` (what
+    ``metaworld.env_dict.ALL_V3_ENVIRONMENTS`` maps names to) rather than the MT1 benchmark or
+    ``gymnasium.make("Meta-World/MT1")``: those sample 50 fixed goals and wrap the env in a
+    task-selection wrapper, while CPL's protocol wants a fresh goal at every reset.
+
+    Trap 1 (the reason for ``_rebuild_observation_space``): v3 clips every ``step``
+    observation to ``sawyer_observation_space``, a ``cached_property`` computed during
+    construction while ``_partially_observable`` is still ``True``, so its goal bounds are
+    ``[0, 0]``.  Flipping the flag afterwards (as CPL-era wrappers do) leaves the goal visible
+    in the reset observation but clipped to zero in every stepped one; the public
+    ``observation_space`` attribute keeps the zero bounds even in MetaWorld's own
+    ``*-goal-observable`` classes.  We drop the cache so it is recomputed from the task's
+    ``goal_space`` and install it as ``observation_space``.
+
+    MetaWorld's ``max_path_length`` (500) makes ``step`` raise once reached; we set it to
+    ``episode_length`` so its own truncation agrees with ours.
+    """
+    name = resolve_task(task)
+    require(isinstance(episode_length, int | np.integer) and episode_length >= 1,
+            f"episode_length must be a positive integer, got {episode_length!r}")
+    require(isinstance(seed, int | np.integer), f"seed must be an integer, got {seed!r}")
+    cls = _env_class(name)
+    env = cls()
+    env._partially_observable = False
+    env._freeze_rand_vec = False
+    env._set_task_called = True  # no Task object: the goal is drawn from _random_reset_space
+    env.seeded_rand_vec = True
+    env.max_path_length = int(episode_length)
+    _rebuild_observation_space(env)
+    env.seed(int(seed))
+    return GoalObservableMetaWorld(env, name, int(episode_length))
+
+
+def _rebuild_observation_space(env: Any) -> None:
+    """Recompute the cached (clipping) observation space under the current observability."""
+    env.__dict__.pop("sawyer_observation_space", None)
+    env.observation_space = env.sawyer_observation_space
+
+
+# --------------------------------------------------------------------------------------------
+# Faithful state snapshots
+# --------------------------------------------------------------------------------------------
+
+_MODEL_FIELDS = ("body_pos", "body_quat", "site_pos", "site_quat")
+"""Model arrays MetaWorld rewrites at reset to place the object/goal (e.g. ``body("box").pos``)."""
+
+
+_CONFIG_ATTRS = frozenset({"max_path_length", "render_mode", "width", "height", "camera_id",
+                           "camera_name"})
+"""Settings of the receiving env that a restore keeps (its horizon, its rendering)."""
+
+
+def _mujoco() -> Any:
+    _metaworld()
+    import mujoco
+
+    return mujoco
+
+
+def get_state(env: gym.Env) -> dict[str, np.ndarray]:
+    """Everything the next steps depend on, as a dict of NumPy arrays (copies).
+
+    Trap 2: MetaWorld's ``get_env_state()`` returns only ``(qpos, qvel)``.  The next step also
+    depends on the mocap target the arm is welded to (``mocap_pos``/``mocap_quat``: actions
+    move the *target*, so a stale target drags the hand back), the solver warm start and
+    controls, the task vector drawn at reset (``_target_pos``, ``_last_rand_vec``,
+    ``obj_init_pos`` and per-task reward constants such as ``maxDist``), the object/goal
+    placement MetaWorld writes into the *model* (``model.body_pos``/``site_pos``), the
+    previous-frame block v3 stacks into each observation (``_prev_obs``) and the step count.
+    We save MuJoCo's full integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``:
+    time, qpos, qvel, act, warm start, ctrl, mocap, applied forces), the model placement
+    arrays, every array/scalar attribute of the MetaWorld env, its generator state (so later
+    resets draw the same goals) and the wrapper's step counter.
+    """
+    mujoco = _mujoco()
+    mw = env.unwrapped
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    physics = np.empty(mujoco.mj_stateSize(mw.model, spec), dtype=np.float64)
+    mujoco.mj_getState(mw.model, mw.data, physics, spec)
+    state: dict[str, np.ndarray] = {
+        "meta/class": np.array(type(mw).__name__),
+        "physics": physics,
+    }
+    for field in _MODEL_FIELDS:
+        state[f"model/{field}"] = np.array(getattr(mw.model, field), copy=True)
+    for key, value in vars(mw).items():
+        if isinstance(value, np.ndarray):
+            state[f"array/{key}"] = np.array(value, copy=True)
+        elif isinstance(value, np.generic):
+            state[f"scalar/{key}"] = np.array(value, copy=True)
+        elif isinstance(value, bool | int | float):
+            state[f"python/{key}"] = np.array(value)
+        elif value is None:
+            state[f"none/{key}"] = np.zeros(0)
+    rng_state = json.dumps(mw.np_random.bit_generator.state).encode()
+    state["rng"] = np.frombuffer(rng_state, dtype=np.uint8).copy()
+    if isinstance(env, GoalObservableMetaWorld):
+        state["wrapper/t"] = np.array(env.t)
+        state["wrapper/needs_reset"] = np.array(env._needs_reset)
+    return state
+
+
+def set_state(env: gym.Env, state: dict[str, np.ndarray]) -> None:
+    """Restore a :func:`get_state` snapshot into ``env`` (same task; any seed or episode).
+
+    Array attributes are written in place when shapes match, because some MetaWorld
+    attributes are views into MuJoCo's data (e.g. bin-picking's ``_target_pos`` is
+    ``get_body_com("bin_goal")``) and rebinding them to copies would change later behaviour.
+    The physics is set last and followed by ``mj_forward`` - which recomputes positions
+    without advancing time - then the goal sites are re-placed exactly as ``step`` does.
+    The continuation is then bit-identical to the original one.
+    """
+    mujoco = _mujoco()
+    mw = env.unwrapped
+    require(str(state.get("meta/class", "")) == type(mw).__name__,
+            f"state was saved from {state.get('meta/class')!s}, not {type(mw).__name__}")
+    for key, value in state.items():
+        kind, _, name = key.partition("/")
+        if name in _CONFIG_ATTRS:
+            continue
+        if kind == "array":
+            current = getattr(mw, name, None)
+            if (isinstance(current, np.ndarray) and current.shape == value.shape
+                    and current.dtype == value.dtype and current.flags.writeable):
+                np.copyto(current, value)
+            else:
+                setattr(mw, name, np.array(value, copy=True))
+        elif kind == "scalar":
+            setattr(mw, name, value[()])
+        elif kind == "python":
+            setattr(mw, name, value.item())
+        elif kind == "none":
+            setattr(mw, name, None)
+    for field in _MODEL_FIELDS:
+        getattr(mw.model, field)[...] = state[f"model/{field}"]
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    mujoco.mj_setState(mw.model, mw.data, state["physics"], spec)
+    mujoco.mj_forward(mw.model, mw.data)
+    # mj_forward re-solves the constraints from the warm start and overwrites
+    # qacc_warmstart with its (iterative, not bit-identical) answer: put the saved one back
+    mujoco.mj_setState(mw.model, mw.data, state["physics"], spec)
+    if mw._target_pos is not None:
+        for site in mw._target_site_config:
+            mw._set_pos_site(*site)
+    mw.np_random.bit_generator.state = json.loads(state["rng"].tobytes().decode())
+    if isinstance(env, GoalObservableMetaWorld) and "wrapper/t" in state:
+        env.t = int(state["wrapper/t"])
+        env._needs_reset = bool(state["wrapper/needs_reset"])
+
+
+# --------------------------------------------------------------------------------------------
+# Behaviour policies with exact labels
+# --------------------------------------------------------------------------------------------
+
+
+class ExpertPolicy:
+    """The scripted ``metaworld.policies`` expert: the deterministic near-optimal pi* (§5.3.1).
+
+    Its mean ``mu(s)`` is the scripted action clipped to ``[-1, 1]^4``.  The scripts use
+    large proportional gains (``p = 25``) and emit actions far outside the box, which the
+    environment clips anyway; clipping here changes nothing the environment sees but keeps the
+    label mean inside the box where a learned Gaussian actor's mean lives.  As a point mass it
+    has no finite density: ``act`` returns ``log_std = -inf`` (the PPL-deterministic
+    pseudo-label of §5.3.3).
+    """
+
+    def __init__(self, task: str) -> None:
+        self.task = resolve_task(task)
+        self._script = _policy_class(self.task)()
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        """``mu(s)``: the scripted action, clipped to the action box (float64).
+
+        The script gets a copy: some scripts edit views of their input in place (door-open's
+        ``pos_door[0] -= 0.05`` shifts the observed handle by 5 cm), which would silently
+        corrupt the observation we record.
+        """
+        with warnings.catch_warnings():
+            # the scripts warn "Constant(s) may be too high" whenever they exceed the box
+            warnings.simplefilter("ignore")
+            raw = self._script.get_action(np.array(obs, dtype=np.float64, copy=True))
+        return np.clip(np.asarray(raw, dtype=np.float64), -1.0, 1.0)
+
+    def act(self, obs: np.ndarray,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(action, mean, log_std)``; the expert's action is its mean."""
+        mu = self.mean(obs)
+        return mu.copy(), mu, np.full(ACTION_DIM, -np.inf)
+
+
+class NoisyExpert(ExpertPolicy):
+    """``a ~ N(mu(s), sigma^2 I)``: a suboptimal behaviour policy with an exact label.
+
+    App. C.4.4 builds its 20%/50%-success data by rolling out SAC checkpoints with Gaussian
+    noise; PPL consumes the behaviour policy's per-step density.  Here the label of step t is
+    ``(mu(s_t), log sigma)`` and the *recorded* action is the unclipped sample, so
+    ``log N(a_t; mu(s_t), sigma^2 I)`` is exactly its density.  The environment executes
+    ``clip(a_t, -1, 1)`` (:class:`GoalObservableMetaWorld`); the label is the density of the
+    recorded pre-clip action, not of the executed one (which has atoms on the box faces).
+    """
+
+    def __init__(self, task: str, sigma: float) -> None:
+        require(isinstance(sigma, int | float | np.floating) and math.isfinite(sigma)
+                and sigma > 0, f"noise level sigma must be a finite number > 0, got {sigma!r}")
+        super().__init__(task)
+        self.sigma = float(sigma)
+        self.log_std = math.log(self.sigma)
+
+    def act(self, obs: np.ndarray,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        mu = self.mean(obs)
+        action = mu + self.sigma * rng.standard_normal(ACTION_DIM)
+        return action, mu, np.full(ACTION_DIM, self.log_std)
+
+
+def gaussian_log_prob(action: np.ndarray, mean: np.ndarray, log_std: np.ndarray) -> np.ndarray:
+    """Diagonal Gaussian log-density summed over the last axis (the label's meaning)."""
+    z = (np.asarray(action, np.float64) - mean) * np.exp(-np.asarray(log_std, np.float64))
+    return np.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def rollout(env: gym.Env, policy: ExpertPolicy, rng: np.random.Generator,
+            episode_length: int = EPISODE_LENGTH) -> dict[str, np.ndarray]:
+    """One episode from ``env.reset()`` with per-step policy labels.
+
+    Returns ``obs`` (T, obs_dim) - the state each action was taken in - ``actions`` (T, 4)
+    as recorded (pre-clip), ``label_mean``/``label_log_std`` (T, 4), ``rewards`` (T,),
+    ``success`` (T,) bool, all float32 but ``success``, and ``final_obs`` (obs_dim,).  The
+    sampled action is rounded to float32 *before* it is executed, so the recorded action is
+    exactly the one the environment saw; the label is then the density of that float32 value
+    (to float32 rounding of the mean).
+    """
+    limit = getattr(env, "episode_length", episode_length)
+    require(isinstance(episode_length, int | np.integer) and 1 <= episode_length <= limit,
+            f"episode_length must be in [1, {limit}], got {episode_length!r}")
+    obs, _ = env.reset()
+    n = int(episode_length)
+    out_obs = np.empty((n, obs.shape[0]), dtype=np.float32)
+    actions = np.empty((n, ACTION_DIM), dtype=np.float32)
+    means = np.empty((n, ACTION_DIM), dtype=np.float32)
+    log_stds = np.empty((n, ACTION_DIM), dtype=np.float32)
+    rewards = np.empty(n, dtype=np.float32)
+    success = np.zeros(n, dtype=bool)
+    for t in range(n):
+        action, mean, log_std = policy.act(obs, rng)
+        out_obs[t] = obs
+        actions[t] = action
+        means[t] = mean
+        log_stds[t] = log_std
+        obs, reward, terminated, truncated, info = env.step(actions[t])
+        rewards[t] = reward
+        success[t] = info["success"]
+        if terminated or (truncated and t + 1 < n):
+            raise RuntimeError(f"episode ended at step {t + 1} of {n}")
+    return {"obs": out_obs, "actions": actions, "label_mean": means, "label_log_std": log_stds,
+            "rewards": rewards, "success": success, "final_obs": obs.astype(np.float32)}
+
+
+def success_rate(task: str, policy: ExpertPolicy, episodes: int, seed: int,
+                 episode_length: int = EPISODE_LENGTH) -> float:
+    """Fraction of ``episodes`` with ``info["success"]`` at *any* step.
+
+    "Any step" is MetaWorld's evaluation criterion (``metaworld.evaluation`` ends an episode
+    at the first success and counts it) and the event CPL's reference code treated as the
+    episode's outcome when it cut transitions after the first success signal (App. C.4.4).
+    Success at the final step would also penalise a policy for nudging a finished task.
+
+    The environment and the policy noise are both seeded from ``seed``, so calls with
+    different policies but one seed see the same goal sequence and the same standard-normal
+    draws (common random numbers, which make the rate smoother in ``sigma``).
+    """
+    require(isinstance(episodes, int | np.integer) and episodes >= 1,
+            f"episodes must be a positive integer, got {episodes!r}")
+    env_seed, noise_seed = np.random.SeedSequence(int(seed)).spawn(2)
+    env = make_env(task, int(env_seed.generate_state(1)[0]), episode_length)
+    rng = np.random.default_rng(noise_seed)
+    hits = 0
+    for _ in range(int(episodes)):
+        hits += bool(rollout(env, policy, rng, episode_length)["success"].any())
+    env.close()
+    return hits / int(episodes)
+
+
+class CalibrationPoint(NamedTuple):
+    """The noise level chosen for one target success rate and the rate it achieved."""
+
+    sigma: float
+    success_rate: float
+
+
+def calibrate(task: str, targets: Sequence[float] = (0.2, 0.5), episodes: int = 20,
+              seed: int = 0, sigma_bounds: tuple[float, float] = (0.05, 4.0),
+              iterations: int = 7, tolerance: float | None = None,
+              ) -> dict[float, CalibrationPoint]:
+    """For each target success rate, a ``sigma`` whose :class:`NoisyExpert` achieves about it.
+
+    The dissertation's heterogeneous data mix policies of ~20% and ~50% success (§5.3.1,
+    App. C.4.4).  Success falls (roughly monotonically) as the noise grows, so we bisect
+    ``log sigma`` on ``sigma_bounds``, evaluating each candidate with
+    :func:`success_rate` on ``episodes`` episodes and one common ``seed`` (evaluations are
+    cached across targets).  We stop when the rate is within ``tolerance`` (default: one
+    episode's worth, ``1/episodes``, but at least 0.05) or after ``iterations`` halvings, and
+    return the evaluated sigma whose rate was closest to the target.  With few episodes the
+    achieved rate has binomial noise of about ``sqrt(p(1-p)/episodes)``; re-evaluate the chosen
+    sigma with more episodes before relying on it.
+    """
+    name = resolve_task(task)
+    lo, hi = (float(b) for b in sigma_bounds)
+    require(0 < lo < hi and math.isfinite(hi), f"sigma_bounds must be 0 < low < high, got "
+            f"{sigma_bounds!r}")
+    require(isinstance(iterations, int) and iterations >= 0, "iterations must be >= 0")
+    for target in targets:
+        require(0.0 <= float(target) <= 1.0, f"target success rates must lie in [0, 1], "
+                f"got {target!r}")
+    tol = max(1.0 / episodes, 0.05) if tolerance is None else float(tolerance)
+    cache: dict[float, float] = {}
+
+    def rate(sigma: float) -> float:
+        if sigma not in cache:
+            cache[sigma] = success_rate(name, NoisyExpert(name, sigma), episodes, seed)
+        return cache[sigma]
+
+    result: dict[float, CalibrationPoint] = {}
+    for target in targets:
+        target = float(target)
+        a, b = math.log(lo), math.log(hi)
+        for s in (lo, hi):
+            rate(s)
+        for _ in range(iterations):
+            if min(abs(r - target) for r in cache.values()) <= tol:
+                break
+            if rate(lo) < target or rate(hi) > target:
+                break  # target outside what the bounds reach; keep the closer end
+            mid = math.exp(0.5 * (a + b))
+            if rate(mid) > target:
+                a = math.log(mid)
+            else:
+                b = math.log(mid)
+        best = min(cache, key=lambda s: (abs(cache[s] - target), s))
+        result[target] = CalibrationPoint(best, cache[best])
+    return result
+
+
+class CalibrationRow(NamedTuple):
+    """One task's line of the calibration table (targets 20% and 50%, §5.3.1)."""
+
+    task: str
+    expert_success: float
+    sigma_20: float
+    achieved_20: float
+    sigma_50: float
+    achieved_50: float
+
+
+def calibration_table(tasks: Sequence[str] = tuple(TASKS), episodes: int = 20, seed: int = 0,
+                      **calibrate_kwargs: Any) -> list[CalibrationRow]:
+    """Expert success and calibrated 20%/50% noise levels per task, for a study to print."""
+    rows = []
+    for task in tasks:
+        name = resolve_task(task)
+        expert = success_rate(name, ExpertPolicy(name), episodes, seed)
+        cal = calibrate(name, (0.2, 0.5), episodes=episodes, seed=seed, **calibrate_kwargs)
+        rows.append(CalibrationRow(name, expert, cal[0.2].sigma, cal[0.2].success_rate,
+                                   cal[0.5].sigma, cal[0.5].success_rate))
+    return rows
+
+
+def format_calibration_table(rows: Sequence[CalibrationRow]) -> str:
+    """The table as aligned text."""
+    lines = [f"{'task':<16} {'expert':>6} {'sigma20':>8} {'rate':>5} {'sigma50':>8} {'rate':>5}"]
+    for r in rows:
+        lines.append(f"{r.task:<16} {r.expert_success:>6.2f} {r.sigma_20:>8.3f} "
+                     f"{r.achieved_20:>5.2f} {r.sigma_50:>8.3f} {r.achieved_50:>5.2f}")
+    return "\n".join(lines)
