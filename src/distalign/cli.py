@@ -153,6 +153,29 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", type=Path, required=True, help="output directory")
     _add_config_options(v, LSVIConfig, "learner hyperparameters")
 
+    d = sub.add_parser("data", help="generate a dataset (data metaworld ...)",
+                       description="Generate an offline preference dataset with exact policy "
+                                   "labels: OUT/dataset.npz, OUT/results.json, OUT/config.json")
+    d.add_argument("source", help="dataset source: metaworld")
+    d.add_argument("--task", required=True, help="bin-picking, button-press, door-open, "
+                                                 "drawer-open, plate-slide or sweep-into")
+    d.add_argument("--kind", default="homogeneous", help="homogeneous or heterogeneous")
+    d.add_argument("--pairing", default="dense", help="dense (pairs on the fly) or sparse")
+    d.add_argument("--segments", type=int, required=True, help="number of 64-step segments")
+    d.add_argument("--labels", default="deterministic",
+                   help="sparse labels: deterministic, bt-soft or bt-sample")
+    d.add_argument("--sigma-p20", type=float, default=None,
+                   help="noise of the ~20%%-success behaviour (default: calibrate)")
+    d.add_argument("--sigma-p50", type=float, default=None,
+                   help="noise of the ~50%%-success behaviour (default: calibrate)")
+    d.add_argument("--calibrate-episodes", type=int, default=20,
+                   help="episodes per calibration evaluation (default 20)")
+    d.add_argument("--segments-per-episode", type=int, default=4)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out", type=Path, required=True)
+    d.add_argument("--workers", type=int, default=None)
+    d.add_argument("--quiet", action="store_true")
+
     r = sub.add_parser("reproduce", help="reproduce a study of the dissertation",
                        description="Studies: " + "; ".join(f"{k}: {v[2]}"
                                                             for k, v in STUDIES.items()))
@@ -289,6 +312,28 @@ def cmd_lsvi(args: argparse.Namespace) -> int:
                            f"{results['episodes_per_second']:.0f}"))
 
 
+def cmd_data(args: argparse.Namespace) -> int:
+    from distalign.experiments.metaworld_data import generate
+
+    require(args.source == "metaworld", f"unknown dataset source {args.source!r}; "
+                                        "choose from metaworld")
+    require(args.workers is None or args.workers >= 1, "--workers must be >= 1")
+    require(args.calibrate_episodes >= 1, "--calibrate-episodes must be >= 1")
+    given = {k: v for k, v in (("p20", args.sigma_p20), ("p50", args.sigma_p50))
+             if v is not None}
+    for name, v in given.items():
+        require(v > 0, f"--sigma-{name} must be > 0, got {v}")
+    res = generate(args.task, args.kind, args.pairing, args.segments, args.out, seed=args.seed,
+                   sigmas=given or None, calibrate_episodes=args.calibrate_episodes,
+                   labels=args.labels, segments_per_episode=args.segments_per_episode,
+                   workers=args.workers, quiet=args.quiet)
+    print(f"wrote {args.out}/dataset.npz: {res['segments']} segments from {res['episodes']} "
+          f"episodes (success {res['episode_success_rate']:.2f}), "
+          f"{res['env_steps_per_second_per_worker']:.0f} env steps/s per worker, "
+          f"{res['wall_seconds']:.0f} s")
+    return 0
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     require(args.study in STUDIES,
             f"unknown study {args.study!r}; choose from {', '.join(STUDIES)}")
@@ -325,8 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return {"train": cmd_train, "lsvi": cmd_lsvi, "reproduce": cmd_reproduce,
-                "list": cmd_list}[args.command](args)
+        return {"train": cmd_train, "lsvi": cmd_lsvi, "data": cmd_data,
+                "reproduce": cmd_reproduce, "list": cmd_list}[args.command](args)
     except UserError as e:
         print(f"distalign: error: {e}", file=sys.stderr)
         return 2

@@ -519,3 +519,63 @@ def format_calibration_table(rows: Sequence[CalibrationRow]) -> str:
         lines.append(f"{r.task:<16} {r.expert_success:>6.2f} {r.sigma_20:>8.3f} "
                      f"{r.achieved_20:>5.2f} {r.sigma_50:>8.3f} {r.achieved_50:>5.2f}")
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ oracle values
+def expert_value(env: GoalObservableMetaWorld, state: dict[str, np.ndarray], obs: np.ndarray,
+                 expert: ExpertPolicy, gamma: float = 1.0) -> float:
+    """V^{pi*}(s) for the rest of the episode, exactly: MuJoCo and the scripted expert are
+    deterministic, so one rollout from the faithfully restored state (trap 2) is the value,
+    not an estimate. pi* is the scripted expert (near-optimal, App. C.4.4's oracle role).
+    ``obs`` is the observation at ``state`` (the expert acts on it)."""
+    set_state(env, state)
+    total, disc = 0.0, 1.0
+    while env.t < env.episode_length:
+        obs, r, _, _, _ = env.step(expert.mean(obs))
+        total += disc * r
+        disc *= gamma
+    return total
+
+
+def advantage_sum(rewards: np.ndarray, v_start: float, v_end: float, gamma: float = 1.0
+                  ) -> float:
+    """sum_t gamma^t A*(s_t, a_t) of a segment, CPL's optimal-advantage score (§5.1.1).
+
+    With deterministic dynamics Q*(s_t, a_t) = r_t + gamma V*(s_{t+1}) exactly, so the sum
+    telescopes: sum_t gamma^t r_t + gamma^T V*(s_T) - V*(s_0). Two expert values per segment
+    replace a critic (``check_advantage_oracle`` verifies the identity step by step)."""
+    T = len(rewards)
+    disc = gamma ** np.arange(T)
+    return float(disc @ np.asarray(rewards, np.float64) + gamma**T * v_end - v_start)
+
+
+def check_advantage_oracle(task: str, seed: int = 0, sigma: float = 1.0, length: int = 16,
+                           start: int = 40, gamma: float = 1.0) -> dict[str, float]:
+    """Compare :func:`advantage_sum` with the step-by-step sum of A*(s_t, a_t) =
+    Q*(s_t, a_t) - V*(s_t), each computed by its own restore-and-roll-out."""
+    env = make_env(task, seed)
+    expert, behaviour = ExpertPolicy(task), NoisyExpert(task, sigma)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset()
+    for _ in range(start):
+        obs, *_ = env.step(behaviour.act(obs, rng)[0])
+    states, observations, actions, rewards = [], [], [], []
+    for _ in range(length + 1):
+        states.append(get_state(env))
+        observations.append(obs.copy())
+        a = np.asarray(behaviour.act(obs, rng)[0], dtype=np.float32)
+        actions.append(a)
+        obs, r, *_ = env.step(a)
+        rewards.append(r)
+    scratch = make_env(task, seed + 1)
+    v = [expert_value(scratch, s, o, expert, gamma) for s, o in zip(states, observations,
+                                                                     strict=True)]
+    telescoped = advantage_sum(np.array(rewards[:length]), v[0], v[length], gamma)
+    stepwise = 0.0
+    for t in range(length):
+        set_state(scratch, states[t])
+        o2, r, *_ = scratch.step(actions[t])
+        q = r + gamma * expert_value(scratch, get_state(scratch), o2, expert, gamma)
+        stepwise += gamma**t * (q - v[t])
+    return {"telescoped": telescoped, "stepwise": stepwise,
+            "abs_error": abs(telescoped - stepwise)}

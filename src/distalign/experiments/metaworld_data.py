@@ -1,0 +1,198 @@
+"""``distalign data metaworld``: offline preference datasets with exact policy labels (§5.3.1).
+
+What is in a dataset:
+- **Episodes.** 250-step episodes come from noisy scripted experts, a ~ N(mu*(s), sigma^2 I)
+  (``envs.metaworld.NoisyExpert``). The noise levels are calibrated per task to about 50 %
+  ("p50") and 20 % ("p20") success, or given.
+- **Data kinds.** ``homogeneous`` uses p50 alone; ``heterogeneous`` mixes p20 and p50
+  episodes half and half, in the spirit of App. C.4.4.
+- **Segments.** Each episode gives ``segments_per_episode`` segments of 64 steps with
+  uniformly drawn starts. Every step carries its exact Gaussian policy label (mean,
+  log-std).
+- **Oracle labels.** The score of a segment is CPL's optimal-advantage sum with respect to the
+  scripted expert pi*. Under MuJoCo's deterministic dynamics it telescopes to
+  sum_t r_t + V*(s_T) - V*(s_0), gamma = 1 (Table C.3). The two expert values come from
+  rollouts from faithfully restored states, which is exact, not an estimate
+  (``envs.metaworld.check_advantage_oracle`` verifies it step by step).
+- **How the score is stored.** ``scores["advantage"]`` holds the terms of that telescoped sum:
+  r_t, with -V*(s_0) added at the first step and V*(s_T) at the last. Only their sum per
+  segment is meaningful. ``scores["reward"]`` holds the rewards.
+- **Pairing.** Dense datasets sample pairs on the fly (no pairs stored). Sparse datasets store
+  a perfect matching with deterministic labels (Bradley-Terry probabilities with
+  ``--labels bt-soft``).
+
+Per-step regret labels (V*(s_t) - Q^{pi_b}(s_t, a_t)) would need Monte-Carlo over the
+behaviour's noise at every step, about 10^3 more simulation. They are not generated.
+
+Generation is split into parts of a few episodes, each written atomically to
+``OUT/parts/`` (``experiments.common.run_jobs``). A rerun resumes, shows progress, and reports
+environment steps per second, oracle rollouts included.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from distalign.errors import require
+from distalign.experiments.common import Job, default_workers, run_jobs
+from distalign.io import write_config, write_json
+
+KINDS = {"homogeneous": (("p50", 1.0),), "heterogeneous": (("p20", 0.5), ("p50", 0.5))}
+SEGMENT_LENGTH = 64
+
+
+def generation_part(task: str, seed: int, part: int, episodes: int, kind: str,
+                    sigmas: dict[str, float], segment_length: int,
+                    segments_per_episode: int) -> dict[str, np.ndarray]:
+    """``episodes`` episodes of one part; returns the segments' arrays and counters."""
+    from distalign.envs.metaworld import (
+        EPISODE_LENGTH,
+        ExpertPolicy,
+        NoisyExpert,
+        advantage_sum,
+        expert_value,
+        get_state,
+        make_env,
+    )
+
+    t0 = time.perf_counter()
+    env = make_env(task, seed * 100_003 + part)
+    scratch = make_env(task, seed * 100_003 + part + 50_000)
+    expert = ExpertPolicy(task)
+    names = [n for n, _ in KINDS[kind]]
+    shares = np.array([w for _, w in KINDS[kind]])
+    rng = np.random.default_rng([seed, part])
+    out: dict[str, list] = {k: [] for k in ("obs", "actions", "label_mean", "label_log_std",
+                                            "behaviour_id", "reward", "advantage", "score")}
+    successes, env_steps = [], 0
+    for e in range(episodes):
+        # a low-discrepancy (golden-ratio) sequence spreads the kinds' shares evenly over
+        # episodes, so any prefix of the dataset has about the right mix
+        u = ((part * episodes + e) * 0.6180339887498949) % 1.0
+        bid = min(int(np.searchsorted(np.cumsum(shares), u, side="right")), len(names) - 1)
+        policy = NoisyExpert(task, sigmas[names[bid]])
+        starts = rng.integers(0, EPISODE_LENGTH - segment_length + 1, size=segments_per_episode)
+        need = set(starts.tolist()) | {int(s) + segment_length for s in starts}
+        snaps: dict[int, tuple] = {}
+        obs, _ = env.reset()
+        ep = {k: [] for k in ("obs", "actions", "mean", "log_std", "reward")}
+        success = False
+        for t in range(EPISODE_LENGTH):
+            if t in need:
+                snaps[t] = (get_state(env), obs.copy())
+            a, mu, log_std = policy.act(obs, rng)
+            a = np.asarray(a, dtype=np.float32)
+            ep["obs"].append(obs.astype(np.float32))
+            ep["actions"].append(a)
+            ep["mean"].append(mu.astype(np.float32))
+            ep["log_std"].append(np.asarray(log_std, np.float32))
+            obs, r, _, _, info = env.step(a)
+            ep["reward"].append(r)
+            success |= info["success"]
+        env_steps += EPISODE_LENGTH
+        successes.append(success)
+        arr = {k: np.asarray(v) for k, v in ep.items()}
+        for s in starts.tolist():
+            end = s + segment_length
+            v0 = expert_value(scratch, *snaps[s], expert)
+            env_steps += EPISODE_LENGTH - s
+            v1 = 0.0
+            if end < EPISODE_LENGTH:
+                v1 = expert_value(scratch, *snaps[end], expert)
+                env_steps += EPISODE_LENGTH - end
+            rew = arr["reward"][s:end].astype(np.float64)
+            adv = rew.copy()
+            adv[0] -= v0
+            adv[-1] += v1
+            out["obs"].append(arr["obs"][s:end])
+            out["actions"].append(arr["actions"][s:end])
+            out["label_mean"].append(arr["mean"][s:end])
+            out["label_log_std"].append(arr["log_std"][s:end])
+            out["behaviour_id"].append(bid)
+            out["reward"].append(rew)
+            out["advantage"].append(adv)
+            out["score"].append(advantage_sum(rew, v0, v1))
+    res = {k: np.asarray(v) for k, v in out.items()}
+    res["successes"] = np.asarray(successes)
+    res["env_steps"] = np.array(env_steps)
+    res["seconds"] = np.array(time.perf_counter() - t0)
+    return res
+
+
+def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, seed: int = 0,
+             sigmas: dict[str, float] | None = None, calibrate_episodes: int = 20,
+             labels: str = "deterministic", segment_length: int = SEGMENT_LENGTH,
+             segments_per_episode: int = 4, episodes_per_part: int = 4,
+             workers: int | None = None, quiet: bool = False) -> dict:
+    """Write ``OUT/dataset.npz`` (format of ``preference.data``) and ``OUT/results.json``."""
+    from distalign.envs.metaworld import calibrate, resolve_task
+    from distalign.preference.data import (
+        PreferenceSet,
+        SegmentSet,
+        label_pairs,
+        save_dataset,
+        sparse_pairs,
+    )
+
+    task = resolve_task(task)
+    require(kind in KINDS, f"unknown dataset kind {kind!r}; choose from {', '.join(KINDS)}")
+    require(pairing in ("dense", "sparse"), f"pairing must be dense or sparse, got {pairing!r}")
+    require(n_segments >= 2, f"--segments must be >= 2, got {n_segments}")
+    require(pairing == "dense" or n_segments % 2 == 0,
+            "sparse pairing compares each segment once: --segments must be even")
+    require(1 <= segment_length <= 250 and segments_per_episode >= 1 and episodes_per_part >= 1,
+            "segment length in [1, 250]; segments per episode and episodes per part >= 1")
+    out = Path(out)
+    names = [n for n, _ in KINDS[kind]]
+    if sigmas is None:
+        cal = calibrate(task, targets=(0.2, 0.5), episodes=calibrate_episodes, seed=seed)
+        sigmas = {"p20": float(cal[0.2].sigma), "p50": float(cal[0.5].sigma)}
+        calibration = {"p20": float(cal[0.2].success_rate), "p50": float(cal[0.5].success_rate),
+                       "episodes": calibrate_episodes}
+    else:
+        require(all(n in sigmas for n in names), f"sigmas needed for {names}")
+        calibration = None
+    n_episodes = -(-n_segments // segments_per_episode)
+    parts = -(-n_episodes // episodes_per_part)
+    config = {"command": "data metaworld", "task": task, "kind": kind, "pairing": pairing,
+              "segments": n_segments, "seed": seed, "sigmas": sigmas, "labels": labels,
+              "segment_length": segment_length, "segments_per_episode": segments_per_episode,
+              "episodes_per_part": episodes_per_part, "calibration": calibration}
+    write_config(out, config)
+    jobs = [Job(f"part{p:05d}", generation_part,
+                dict(task=task, seed=seed, part=p, episodes=episodes_per_part, kind=kind,
+                     sigmas=sigmas, segment_length=segment_length,
+                     segments_per_episode=segments_per_episode)) for p in range(parts)]
+    t0 = time.perf_counter()
+    res = run_jobs(jobs, out, workers or default_workers(), not quiet, f"data {task}")
+    wall = time.perf_counter() - t0
+    cat = {k: np.concatenate([res[j.key][k] for j in jobs])[:n_segments]
+           for k in ("obs", "actions", "label_mean", "label_log_std", "behaviour_id", "reward",
+                     "advantage", "score")}
+    segments = SegmentSet(obs=cat["obs"], actions=cat["actions"], label_kind="gaussian",
+                          label_mean=cat["label_mean"], label_log_std=cat["label_log_std"],
+                          behaviour_id=cat["behaviour_id"].astype(np.int64),
+                          behaviour_names=tuple(names),
+                          scores={"reward": cat["reward"], "advantage": cat["advantage"]})
+    pairs = None
+    if pairing == "sparse":
+        rng = np.random.default_rng([seed, 7])
+        first, second = sparse_pairs(n_segments, rng)
+        y = label_pairs(cat["score"][first], cat["score"][second], kind=labels, rng=rng)
+        swap = y < 0.5
+        pairs = PreferenceSet(np.where(swap, second, first), np.where(swap, first, second),
+                              np.where(swap, 1.0 - y, y))
+    save_dataset(out / "dataset.npz", segments, pairs, meta=config)
+    steps = int(sum(int(res[j.key]["env_steps"]) for j in jobs))
+    cpu = float(sum(float(res[j.key]["seconds"]) for j in jobs))
+    succ = np.concatenate([res[j.key]["successes"] for j in jobs])
+    results = {"task": task, "kind": kind, "pairing": pairing, "segments": n_segments,
+               "episodes": int(succ.size), "episode_success_rate": float(succ.mean()),
+               "env_steps": steps, "env_steps_per_second_per_worker": steps / max(cpu, 1e-9),
+               "wall_seconds": wall, "sigmas": sigmas, "calibration": calibration,
+               "score_mean": float(cat["score"].mean()), "score_std": float(cat["score"].std())}
+    write_json(out / "results.json", results)
+    return results
