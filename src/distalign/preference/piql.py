@@ -86,7 +86,10 @@ class PIQL:
     def r(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return self.reward(torch.cat([obs, act], -1))[..., 0]
 
-    def fit(self, segments: SegmentSet, pairs: DensePairs | PreferenceSet, seed: int) -> PIQL:
+    def fit(self, segments: SegmentSet, pairs: DensePairs | PreferenceSet, seed: int,
+            on_eval=None, eval_every: int = 5_000) -> PIQL:
+        """Both phases; ``on_eval(step, policy)`` every ``eval_every`` steps (reward-model
+        steps included in the count)."""
         require(not segments.discrete_actions and not segments.discrete_obs,
                 "P-IQL here needs continuous observations and actions")
         require(segments.length >= 2, "P-IQL needs segments of at least 2 steps (transitions)")
@@ -105,6 +108,7 @@ class PIQL:
             opt.zero_grad()
             loss.backward()
             opt.step()
+        step = cfg.reward_steps
         s, a, s_next = obs[:, :-1].reshape(-1, obs.shape[-1]), act[:, :-1].reshape(
             -1, act.shape[-1]), obs[:, 1:].reshape(-1, obs.shape[-1])
         with torch.no_grad():
@@ -140,6 +144,9 @@ class PIQL:
             opt_pi.zero_grad()
             loss_pi.backward()
             opt_pi.step()
+            step += 1
+            if on_eval is not None and step % eval_every == 0:
+                on_eval(step, self.policy)
         return self
 
     def n_parameters(self) -> int:
