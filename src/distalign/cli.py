@@ -168,12 +168,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--labels", default="deterministic",
                    help="sparse labels: deterministic, bt-soft or bt-sample")
     d.add_argument("--sigma-p20", type=float, default=None,
-                   help="noise of the ~20%%-success behaviour (default: calibrate)")
+                   help="parameter (bias or noise) of the ~20%%-success behaviour "
+                        "(default: calibrate)")
     d.add_argument("--sigma-p50", type=float, default=None,
-                   help="noise of the ~50%%-success behaviour (default: calibrate)")
+                   help="parameter of the ~50%%-success behaviour (default: calibrate)")
     d.add_argument("--calibrate-episodes", type=int, default=20,
                    help="episodes per calibration evaluation (default 20)")
     d.add_argument("--segments-per-episode", type=int, default=4)
+    d.add_argument("--behaviour", default="biased",
+                   help="biased (the expert aims at object/goal positions displaced by b "
+                        "metres, noise 0.3; default) or noisy (expert mean, noise sigma); "
+                        "--sigma-p20/--sigma-p50 then give b or sigma")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", type=Path, required=True)
     d.add_argument("--workers", type=int, default=None)
@@ -329,7 +334,7 @@ def cmd_data(args: argparse.Namespace) -> int:
     res = generate(args.task, args.kind, args.pairing, args.segments, args.out, seed=args.seed,
                    sigmas=given or None, calibrate_episodes=args.calibrate_episodes,
                    labels=args.labels, segments_per_episode=args.segments_per_episode,
-                   workers=args.workers, quiet=args.quiet)
+                   workers=args.workers, quiet=args.quiet, behaviour=args.behaviour)
     print(f"wrote {args.out}/dataset.npz: {res['segments']} segments from {res['episodes']} "
           f"episodes (success {res['episode_success_rate']:.2f}), "
           f"{res['env_steps_per_second_per_worker']:.0f} env steps/s per worker, "

@@ -360,6 +360,41 @@ class NoisyExpert(ExpertPolicy):
         return action, mu, np.full(ACTION_DIM, self.log_std)
 
 
+class BiasedExpert(NoisyExpert):
+    """``a ~ N(mu*(s~), sigma^2 I)`` where s~ is the observation with the object and goal
+    positions displaced by b u: the expert aims at the wrong place.
+
+    Zero-mean noise around the expert leaves the expert recoverable by plain behaviour
+    cloning (the mean of the data is mu*), which makes a preference benchmark trivial (a pilot
+    run: every method reached 100 % on button-press). A bias added to the *action* does not
+    help either: the scripted controllers have gain 25 and cancel it. Displacing what the
+    expert sees (obs[4:7], the first object's position, and obs[-3:], the goal) by b metres
+    along a unit direction u (seeded per task) gives a systematically wrong behaviour, like
+    a partly trained policy. The label is still exactly Gaussian: mean mu*(s~), log sigma.
+    """
+
+    def __init__(self, task: str, sigma: float, bias: float) -> None:
+        require(isinstance(bias, int | float | np.floating) and math.isfinite(bias)
+                and bias >= 0, f"bias must be a finite number >= 0, got {bias!r}")
+        super().__init__(task, sigma)
+        rng = np.random.default_rng(sorted(TASKS).index(self.task))
+        u = rng.normal(size=3)
+        self.direction = u / np.linalg.norm(u)
+        self.bias = float(bias)
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        shifted = np.array(obs, dtype=np.float64, copy=True)
+        shifted[4:7] += self.bias * self.direction
+        shifted[-3:] += self.bias * self.direction
+        return super().mean(shifted)
+
+
+def make_behaviour(task: str, kind: str, param: float, sigma: float = 0.3) -> NoisyExpert:
+    """``noisy``: NoisyExpert(sigma = param); ``biased``: BiasedExpert(sigma, bias = param)."""
+    require(kind in ("noisy", "biased"), f"behaviour must be noisy or biased, got {kind!r}")
+    return NoisyExpert(task, param) if kind == "noisy" else BiasedExpert(task, sigma, param)
+
+
 def gaussian_log_prob(action: np.ndarray, mean: np.ndarray, log_std: np.ndarray) -> np.ndarray:
     """Diagonal Gaussian log-density summed over the last axis (the label's meaning)."""
     z = (np.asarray(action, np.float64) - mean) * np.exp(-np.asarray(log_std, np.float64))
@@ -438,6 +473,7 @@ class CalibrationPoint(NamedTuple):
 def calibrate(task: str, targets: Sequence[float] = (0.2, 0.5), episodes: int = 20,
               seed: int = 0, sigma_bounds: tuple[float, float] = (0.05, 4.0),
               iterations: int = 7, tolerance: float | None = None,
+              behaviour: str = "noisy", sigma: float = 0.3,
               ) -> dict[float, CalibrationPoint]:
     """For each target success rate, a ``sigma`` whose :class:`NoisyExpert` achieves about it.
 
@@ -460,11 +496,13 @@ def calibrate(task: str, targets: Sequence[float] = (0.2, 0.5), episodes: int = 
         require(0.0 <= float(target) <= 1.0, f"target success rates must lie in [0, 1], "
                 f"got {target!r}")
     tol = max(1.0 / episodes, 0.05) if tolerance is None else float(tolerance)
+    sigma_fixed = float(sigma)
     cache: dict[float, float] = {}
 
     def rate(sigma: float) -> float:
         if sigma not in cache:
-            cache[sigma] = success_rate(name, NoisyExpert(name, sigma), episodes, seed)
+            cache[sigma] = success_rate(name, make_behaviour(name, behaviour, sigma, sigma_fixed),
+                                        episodes, seed)
         return cache[sigma]
 
     result: dict[float, CalibrationPoint] = {}

@@ -1,9 +1,12 @@
 """``distalign data metaworld``: offline preference datasets with exact policy labels (§5.3.1).
 
 What is in a dataset:
-- **Episodes.** 250-step episodes come from noisy scripted experts, a ~ N(mu*(s), sigma^2 I)
-  (``envs.metaworld.NoisyExpert``). The noise levels are calibrated per task to about 50 %
-  ("p50") and 20 % ("p20") success, or given.
+- **Episodes.** 250-step episodes come from scripted experts with exact Gaussian behaviour:
+  ``noisy`` a ~ N(mu*(s), sigma^2 I) or ``biased`` a ~ N(mu*(s~), 0.3^2 I), the expert
+  acting on object and goal positions displaced by b metres (``envs.metaworld.BiasedExpert``;
+  zero-mean noise lets BC recover the expert, so ``biased`` is the meaningful benchmark).
+  The parameter (sigma or b) is calibrated per task to about 50 % ("p50") and 20 % ("p20")
+  success, or given.
 - **Data kinds.** ``homogeneous`` uses p50 alone; ``heterogeneous`` mixes p20 and p50
   episodes half and half, in the spirit of App. C.4.4.
 - **Segments.** Each episode gives ``segments_per_episode`` segments of 64 steps with
@@ -46,15 +49,16 @@ SEGMENT_LENGTH = 64
 
 def generation_part(task: str, seed: int, part: int, episodes: int, kind: str,
                     sigmas: dict[str, float], segment_length: int,
-                    segments_per_episode: int) -> dict[str, np.ndarray]:
+                    segments_per_episode: int, behaviour: str = "noisy"
+                    ) -> dict[str, np.ndarray]:
     """``episodes`` episodes of one part; returns the segments' arrays and counters."""
     from distalign.envs.metaworld import (
         EPISODE_LENGTH,
         ExpertPolicy,
-        NoisyExpert,
         advantage_sum,
         expert_value,
         get_state,
+        make_behaviour,
         make_env,
     )
 
@@ -73,7 +77,7 @@ def generation_part(task: str, seed: int, part: int, episodes: int, kind: str,
         # episodes, so any prefix of the dataset has about the right mix
         u = ((part * episodes + e) * 0.6180339887498949) % 1.0
         bid = min(int(np.searchsorted(np.cumsum(shares), u, side="right")), len(names) - 1)
-        policy = NoisyExpert(task, sigmas[names[bid]])
+        policy = make_behaviour(task, behaviour, sigmas[names[bid]])
         starts = rng.integers(0, EPISODE_LENGTH - segment_length + 1, size=segments_per_episode)
         need = set(starts.tolist()) | {int(s) + segment_length for s in starts}
         snaps: dict[int, tuple] = {}
@@ -126,7 +130,8 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
              sigmas: dict[str, float] | None = None, calibrate_episodes: int = 20,
              labels: str = "deterministic", segment_length: int = SEGMENT_LENGTH,
              segments_per_episode: int = 4, episodes_per_part: int = 4,
-             workers: int | None = None, quiet: bool = False) -> dict:
+             workers: int | None = None, quiet: bool = False, behaviour: str = "noisy"
+             ) -> dict:
     """Write ``OUT/dataset.npz`` (format of ``preference.data``) and ``OUT/results.json``."""
     from distalign.envs.metaworld import calibrate, resolve_task
     from distalign.preference.data import (
@@ -148,7 +153,9 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
     out = Path(out)
     names = [n for n, _ in KINDS[kind]]
     if sigmas is None:
-        cal = calibrate(task, targets=(0.2, 0.5), episodes=calibrate_episodes, seed=seed)
+        bounds = (0.05, 4.0) if behaviour == "noisy" else (0.0, 0.3)
+        cal = calibrate(task, targets=(0.2, 0.5), episodes=calibrate_episodes, seed=seed,
+                        behaviour=behaviour, sigma_bounds=(max(bounds[0], 1e-3), bounds[1]))
         sigmas = {"p20": float(cal[0.2].sigma), "p50": float(cal[0.5].sigma)}
         calibration = {"p20": float(cal[0.2].success_rate), "p50": float(cal[0.5].success_rate),
                        "episodes": calibrate_episodes}
@@ -160,12 +167,14 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
     config = {"command": "data metaworld", "task": task, "kind": kind, "pairing": pairing,
               "segments": n_segments, "seed": seed, "sigmas": sigmas, "labels": labels,
               "segment_length": segment_length, "segments_per_episode": segments_per_episode,
-              "episodes_per_part": episodes_per_part, "calibration": calibration}
+              "episodes_per_part": episodes_per_part, "calibration": calibration,
+              "behaviour": behaviour}
     write_config(out, config)
     jobs = [Job(f"part{p:05d}", generation_part,
                 dict(task=task, seed=seed, part=p, episodes=episodes_per_part, kind=kind,
                      sigmas=sigmas, segment_length=segment_length,
-                     segments_per_episode=segments_per_episode)) for p in range(parts)]
+                     segments_per_episode=segments_per_episode, behaviour=behaviour))
+            for p in range(parts)]
     t0 = time.perf_counter()
     res = run_jobs(jobs, out, workers or default_workers(), not quiet, f"data {task}")
     wall = time.perf_counter() - t0

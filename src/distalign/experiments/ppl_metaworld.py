@@ -40,7 +40,7 @@ LABELS = {"sft": "SFT", "p-iql": "P-IQL", "cpl": "CPL", "ppl": "PPL",
 PRESETS = {
     "smoke": {"tasks": ["button-press"], "kinds": ["homogeneous", "heterogeneous"],
               "pairings": ["dense"], "seeds": 1, "segments": {"dense": 8, "sparse": 16},
-              "segment_length": 16, "sigmas": {"p20": 1.76, "p50": 1.43},
+              "segment_length": 16, "sigmas": {"p20": 0.1, "p50": 0.05},
               "hidden": [32, 32], "batch": 8, "bc_steps": 20, "steps": 40, "warmup": 5,
               "eval_every": 30, "eval_episodes": 1, "lookahead": 2, "lr": 1e-3},
     "quick": {"tasks": ["button-press", "drawer-open"], "kinds": ["homogeneous",
@@ -125,7 +125,7 @@ def run_ppl_metaworld(preset: str, out: Path, quiet: bool = False, workers: int 
                 data[task, kind, pairing] = generate(
                     task, kind, pairing, int(p["segments"][pairing]), d, seed=0,
                     sigmas=p["sigmas"], segment_length=int(p["segment_length"]),
-                    workers=workers, quiet=quiet)
+                    workers=workers, quiet=quiet, behaviour=p.get("behaviour", "biased"))
                 for method in METHODS:
                     for seed in seeds:
                         key = f"{task}__{kind}__{pairing}__{method}__s{seed}"

@@ -1,0 +1,44 @@
+"""The biased behaviour policy: an exact Gaussian label around a systematically wrong mean."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from distalign.envs.metaworld import (  # noqa: E402
+    BiasedExpert,
+    ExpertPolicy,
+    NoisyExpert,
+    make_behaviour,
+    make_env,
+    success_rate,
+)
+from distalign.errors import UserError  # noqa: E402
+
+
+def test_biased_mean_is_the_expert_on_displaced_positions():
+    env = make_env("button-press", seed=0)
+    obs, _ = env.reset()
+    expert = ExpertPolicy("button-press")
+    for _ in range(60):  # near the button, where the controller is no longer saturated
+        obs, *_ = env.step(expert.mean(obs))
+    pol = BiasedExpert("button-press", 0.3, 0.1)
+    shifted = obs.copy()
+    shifted[4:7] += 0.1 * pol.direction
+    shifted[-3:] += 0.1 * pol.direction
+    assert np.allclose(pol.mean(obs), ExpertPolicy("button-press").mean(shifted))
+    assert not np.allclose(pol.mean(obs), ExpertPolicy("button-press").mean(obs))
+    a, mu, log_std = pol.act(obs, np.random.default_rng(0))
+    assert np.allclose(mu, pol.mean(obs)) and np.allclose(log_std, np.log(0.3))
+    zero = BiasedExpert("button-press", 0.3, 0.0)
+    assert np.allclose(zero.mean(obs), NoisyExpert("button-press", 0.3).mean(obs))
+
+
+def test_a_large_displacement_breaks_the_task_while_the_expert_succeeds():
+    ok = success_rate("button-press", make_behaviour("button-press", "biased", 0.0), 3, 0)
+    bad = success_rate("button-press", make_behaviour("button-press", "biased", 0.3), 3, 0)
+    assert ok == 1.0 and bad < ok
+    with pytest.raises(UserError, match="behaviour"):
+        make_behaviour("button-press", "greedy", 0.1)
