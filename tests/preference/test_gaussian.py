@@ -72,3 +72,11 @@ def test_ppl_refuses_missing_or_wrong_labels():
                       GaussianConfig(steps=1, bc_steps=0), 0)
     with pytest.raises(UserError, match="unknown method"):
         GaussianConfig(method="p-iql")
+
+
+def test_segments_shorter_than_the_lookahead_are_refused():
+    rng = np.random.default_rng(2)
+    seg = _dataset(rng, M=8, T=3)
+    with pytest.raises(UserError, match="L"):
+        train_offline(seg, DensePairs(seg, Labeler(scorer="regret")),
+                      GaussianConfig(steps=1, bc_steps=0, lookahead=4), 0)

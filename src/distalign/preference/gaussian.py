@@ -27,7 +27,13 @@ from torch import nn
 
 from distalign.errors import require
 from distalign.preference import losses as L
-from distalign.preference.data import DensePairs, PreferenceSet, SegmentSet, require_policy_labels
+from distalign.preference.data import (
+    DensePairs,
+    PreferenceSet,
+    SegmentSet,
+    require_min_length,
+    require_policy_labels,
+)
 
 METHODS = ("sft", "cpl", "ppl", "ppl-det")
 
@@ -119,6 +125,8 @@ def train_offline(segments: SegmentSet, pairs: DensePairs | PreferenceSet, cfg: 
     ``step`` counts all gradient steps (BC included), as Fig. 5.5's x-axis does."""
     require(not segments.discrete_actions and not segments.discrete_obs,
             "the Gaussian learner needs continuous observations and actions")
+    if cfg.method in ("ppl", "ppl-det"):
+        require_min_length(segments, cfg.lookahead)
     if cfg.method == "ppl":
         require_policy_labels(segments)
         require(segments.label_kind == "gaussian",
