@@ -42,3 +42,15 @@ def test_a_large_displacement_breaks_the_task_while_the_expert_succeeds():
     assert ok == 1.0 and bad < ok
     with pytest.raises(UserError, match="behaviour"):
         make_behaviour("button-press", "greedy", 0.1)
+
+
+def test_per_episode_displacement_is_bounded_and_redrawn():
+    pol = make_behaviour("button-press", "biased", 0.1)
+    rng = np.random.default_rng(0)
+    offsets = []
+    for _ in range(50):
+        pol.begin_episode(rng)
+        offsets.append(pol._offset.copy())
+    norms = np.linalg.norm(offsets, axis=1)
+    assert norms.max() <= 0.2 + 1e-12 and len({tuple(o) for o in offsets}) == 50
+    assert 0.07 < norms.mean() < 0.13  # U[0, 2b] has mean b

@@ -328,6 +328,9 @@ class ExpertPolicy:
             raw = self._script.get_action(np.array(obs, dtype=np.float64, copy=True))
         return np.clip(np.asarray(raw, dtype=np.float64), -1.0, 1.0)
 
+    def begin_episode(self, rng: np.random.Generator) -> None:
+        """Per-episode randomness of the behaviour (none for the expert); called at reset."""
+
     def act(self, obs: np.ndarray,
             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(action, mean, log_std)``; the expert's action is its mean."""
@@ -373,7 +376,8 @@ class BiasedExpert(NoisyExpert):
     a partly trained policy. The label is still exactly Gaussian: mean mu*(s~), log sigma.
     """
 
-    def __init__(self, task: str, sigma: float, bias: float) -> None:
+    def __init__(self, task: str, sigma: float, bias: float, per_episode: bool = False
+                 ) -> None:
         require(isinstance(bias, int | float | np.floating) and math.isfinite(bias)
                 and bias >= 0, f"bias must be a finite number >= 0, got {bias!r}")
         super().__init__(task, sigma)
@@ -381,18 +385,33 @@ class BiasedExpert(NoisyExpert):
         u = rng.normal(size=3)
         self.direction = u / np.linalg.norm(u)
         self.bias = float(bias)
+        self.per_episode = per_episode
+        self._offset = self.bias * self.direction
+
+    def begin_episode(self, rng: np.random.Generator) -> None:
+        """With ``per_episode``, draw this episode's displacement: a uniform direction and a
+        magnitude ~ U[0, 2b]. Success then falls smoothly in b (an average over
+        displacements) instead of at one threshold, which makes 20 % and 50 % calibrate to
+        distinct b. Within the episode the policy is a fixed Gaussian, so the labels stay
+        exact."""
+        if self.per_episode:
+            u = rng.normal(size=3)
+            self._offset = rng.uniform(0.0, 2.0 * self.bias) * u / np.linalg.norm(u)
 
     def mean(self, obs: np.ndarray) -> np.ndarray:
         shifted = np.array(obs, dtype=np.float64, copy=True)
-        shifted[4:7] += self.bias * self.direction
-        shifted[-3:] += self.bias * self.direction
+        shifted[4:7] += self._offset
+        shifted[-3:] += self._offset
         return super().mean(shifted)
 
 
 def make_behaviour(task: str, kind: str, param: float, sigma: float = 0.3) -> NoisyExpert:
-    """``noisy``: NoisyExpert(sigma = param); ``biased``: BiasedExpert(sigma, bias = param)."""
+    """``noisy``: NoisyExpert(sigma = param); ``biased``: BiasedExpert(sigma, bias = param) with
+    a per-episode displacement (see :meth:`BiasedExpert.begin_episode`)."""
     require(kind in ("noisy", "biased"), f"behaviour must be noisy or biased, got {kind!r}")
-    return NoisyExpert(task, param) if kind == "noisy" else BiasedExpert(task, sigma, param)
+    if kind == "noisy":
+        return NoisyExpert(task, param)
+    return BiasedExpert(task, sigma, param, per_episode=True)
 
 
 def gaussian_log_prob(action: np.ndarray, mean: np.ndarray, log_std: np.ndarray) -> np.ndarray:
@@ -416,6 +435,7 @@ def rollout(env: gym.Env, policy: ExpertPolicy, rng: np.random.Generator,
     require(isinstance(episode_length, int | np.integer) and 1 <= episode_length <= limit,
             f"episode_length must be in [1, {limit}], got {episode_length!r}")
     obs, _ = env.reset()
+    policy.begin_episode(rng)
     n = int(episode_length)
     out_obs = np.empty((n, obs.shape[0]), dtype=np.float32)
     actions = np.empty((n, ACTION_DIM), dtype=np.float32)

@@ -3,7 +3,8 @@
 What is in a dataset:
 - **Episodes.** 250-step episodes come from scripted experts with exact Gaussian behaviour:
   ``noisy`` a ~ N(mu*(s), sigma^2 I) or ``biased`` a ~ N(mu*(s~), 0.3^2 I), the expert
-  acting on object and goal positions displaced by b metres (``envs.metaworld.BiasedExpert``;
+  acting on object and goal positions displaced by a per-episode random offset of magnitude
+  U[0, 2b] (``envs.metaworld.BiasedExpert``;
   zero-mean noise lets BC recover the expert, so ``biased`` is the meaningful benchmark).
   The parameter (sigma or b) is calibrated per task to about 50 % ("p50") and 20 % ("p20")
   success, or given.
@@ -82,6 +83,7 @@ def generation_part(task: str, seed: int, part: int, episodes: int, kind: str,
         need = set(starts.tolist()) | {int(s) + segment_length for s in starts}
         snaps: dict[int, tuple] = {}
         obs, _ = env.reset()
+        policy.begin_episode(rng)
         ep = {k: [] for k in ("obs", "actions", "mean", "log_std", "reward")}
         success = False
         for t in range(EPISODE_LENGTH):
