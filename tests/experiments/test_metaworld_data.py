@@ -43,12 +43,15 @@ def test_dataset_has_exact_labels_and_consistent_preferences(tiny):
 
 def test_rerun_resumes_from_parts(tiny):
     out, _ = tiny
-    before = (out / "dataset.npz").read_bytes()
+    seg0, pairs0, _ = load_dataset(out / "dataset.npz")
+    parts = sorted((out / "parts").glob("*.npz"))
+    stamps = [p.stat().st_mtime_ns for p in parts]
     generate("button-press", "heterogeneous", "sparse", 8, out, seed=0, sigmas=SIGMAS,
              segment_length=16, segments_per_episode=2, episodes_per_part=1, workers=1,
              quiet=True)
-    seg0, _, _ = load_dataset(out / "dataset.npz")
-    assert len(before) > 0 and seg0.obs.shape == (8, 16, 39)
+    assert len(parts) == 4 and [p.stat().st_mtime_ns for p in parts] == stamps  # reused
+    seg1, pairs1, _ = load_dataset(out / "dataset.npz")
+    assert np.array_equal(seg0.obs, seg1.obs) and np.array_equal(pairs0.label, pairs1.label)
 
 
 def test_oracle_telescoping_matches_stepwise_advantages():

@@ -137,9 +137,9 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
     """Write ``OUT/dataset.npz`` (format of ``preference.data``) and ``OUT/results.json``."""
     from distalign.envs.metaworld import calibrate, resolve_task
     from distalign.preference.data import (
-        PreferenceSet,
+        Labeler,
         SegmentSet,
-        label_pairs,
+        label_index_pairs,
         save_dataset,
         sparse_pairs,
     )
@@ -155,9 +155,9 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
     out = Path(out)
     names = [n for n, _ in KINDS[kind]]
     if sigmas is None:
-        bounds = (0.05, 4.0) if behaviour == "noisy" else (0.0, 0.3)
+        bounds = (0.05, 4.0) if behaviour == "noisy" else (1e-3, 0.3)  # sigma, or b (metres)
         cal = calibrate(task, targets=(0.2, 0.5), episodes=calibrate_episodes, seed=seed,
-                        behaviour=behaviour, sigma_bounds=(max(bounds[0], 1e-3), bounds[1]))
+                        behaviour=behaviour, sigma_bounds=bounds)
         sigmas = {"p20": float(cal[0.2].sigma), "p50": float(cal[0.5].sigma)}
         calibration = {"p20": float(cal[0.2].success_rate), "p50": float(cal[0.5].success_rate),
                        "episodes": calibrate_episodes}
@@ -192,10 +192,7 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
     if pairing == "sparse":
         rng = np.random.default_rng([seed, 7])
         first, second = sparse_pairs(n_segments, rng)
-        y = label_pairs(cat["score"][first], cat["score"][second], kind=labels, rng=rng)
-        swap = y < 0.5
-        pairs = PreferenceSet(np.where(swap, second, first), np.where(swap, first, second),
-                              np.where(swap, 1.0 - y, y))
+        pairs = label_index_pairs(cat["score"], first, second, Labeler(kind=labels), rng=rng)
     save_dataset(out / "dataset.npz", segments, pairs, meta=config)
     steps = int(sum(int(res[j.key]["env_steps"]) for j in jobs))
     cpu = float(sum(float(res[j.key]["seconds"]) for j in jobs))

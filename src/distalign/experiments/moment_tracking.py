@@ -275,7 +275,7 @@ def _density(spec: dict, job: dict, N_density: int, out: Path, name: str) -> dic
     for label, psi in (("exact moments", exact_psi), ("SF-LSVI moments", job["density_moments"])):
         for n in sorted({2, 4, N_density}):
             try:
-                x, dens, _ = _maxent(maxent_density, psi[:n], H)
+                x, dens = maxent_density(psi[:n], H)[:2]
                 w_me = float(w1_to_discrete(x, dens, atoms, probs))
             except Exception as e:  # infeasible / boundary moments: report, do not crash
                 w_me, x, dens = None, None, None
@@ -304,13 +304,6 @@ def _density(spec: dict, job: dict, N_density: int, out: Path, name: str) -> dic
     save_figure(fig, out / f"density_{name}.png")
     plt.close(fig)
     return out_d
-
-
-def _maxent(fn, psi, H):
-    r = fn(psi, H)
-    if isinstance(r, dict):
-        return r["x"], r["density"], r.get("moment_error")
-    return r[0], r[1], (r[2] if len(r) > 2 else None)
 
 
 def _error_figure(errs, methods, cps, name, N, out: Path) -> None:

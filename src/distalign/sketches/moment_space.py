@@ -274,28 +274,6 @@ def project_moments(
     return flat_out.reshape(arr.shape), changed
 
 
-def _schur_bound(mat: np.ndarray) -> np.ndarray:
-    """v^T M^+ v for mat = [[M, v], [v^T, c]]: PSD-ness of mat, given M >= 0, is c >= this
-    (Schur complement; the pseudo-inverse covers a singular M, i.e. a prefix on the boundary
-    of the moment space, where the next moment is determined)."""
-    M, v = mat[..., :-1, :-1], mat[..., :-1, -1]
-    if M.shape[-1] == 0:
-        return np.zeros(mat.shape[:-2])
-    # a relative ridge instead of an SVD pseudo-inverse: ~50x faster on these tiny batches;
-    # it can only loosen the bound by O(1e-13) when M is (near) singular
-    d = M.shape[-1]
-    eps = 1e-13 * np.maximum(np.trace(M, axis1=-2, axis2=-1), 1e-3)
-    if d == 1:  # closed form: no LAPACK call overhead (a 2x2 closed form loses too much
-        # precision near the boundary, where LU with pivoting does not)
-        return v[..., 0] ** 2 / (M[..., 0, 0] + eps)
-    Mr = M + eps[..., None, None] * np.eye(d)
-    try:
-        x = np.linalg.solve(Mr, v[..., None])[..., 0]
-    except np.linalg.LinAlgError:  # exactly singular despite the ridge: the slow, sure way
-        x = np.einsum("...ij,...j->...i", np.linalg.pinv(M, hermitian=True), v)
-    return np.einsum("...i,...i->...", v, x)
-
-
 def project_moments_sequential(
     psi: np.ndarray | list | tuple, H: float, normalized: bool = True, tol: float = 1e-10
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -325,8 +303,11 @@ def project_moments_sequential(
 
 @numba.njit(cache=True)
 def _schur_nb(A: np.ndarray, size: int) -> float:
-    """v^T (M + eps I)^-1 v for the leading ``size`` x ``size`` block [[M, v], [v^T, c]] of A
-    (see :func:`_schur_bound`), by Gaussian elimination with partial pivoting."""
+    """v^T (M + eps I)^-1 v for the leading ``size`` x ``size`` block [[M, v], [v^T, c]] of A:
+    given M >= 0, that block is PSD iff c >= this (Schur complement). A relative ridge eps
+    stands in for a pseudo-inverse when M is (near) singular, i.e. when the prefix lies on the
+    boundary of the moment space; it loosens the bound by O(1e-13). Gaussian elimination with
+    partial pivoting (a 2x2 closed form loses too much precision near the boundary)."""
     d = size - 1
     if d <= 0:
         return 0.0
