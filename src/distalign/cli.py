@@ -40,7 +40,16 @@ STUDIES = {
     "ppl-metaworld": ("ppl_metaworld", "run_ppl_metaworld",
                       "Table 5.2 / Fig. 5.5 on generated MetaWorld data: SFT, CPL, PPL, "
                       "PPL-det, P-IQL"),
+    "lunarlander": ("deep_pqr", "run_lunarlander",
+                    "Fig. 3.8: PQR, p-DLTV, DLTV, QR-DQN on LunarLander-v3 (the text's v2)"),
+    "minatar": ("deep_pqr", "run_minatar", "MinAtar's five games: PQR, QR-DQN, IQN, DLTV"),
+    "atari": ("deep_pqr", "run_atari",
+              "Table 3.2 / A.2 / A.3 shaped: human-normalised and raw scores (--protocol, "
+              "--games)"),
+    "pong-schedules": ("deep_pqr", "run_pong_schedules",
+                       "Fig. 3.11: PQR's Delta_t schedule ablation on Pong"),
 }
+ATARI_STUDIES = ("atari", "pong-schedules")
 
 
 def _study(name: str):
@@ -48,7 +57,9 @@ def _study(name: str):
 
     module, fn, _ = STUDIES[name]
     mod = importlib.import_module(f"distalign.experiments.{module}")
-    return getattr(mod, fn), mod.PRESETS
+    # a module holding several studies keeps their presets in STUDY_PRESETS[name]
+    presets = getattr(mod, "STUDY_PRESETS", {}).get(name) or mod.PRESETS
+    return getattr(mod, fn), presets
 
 
 class _Parser(argparse.ArgumentParser):
@@ -194,6 +205,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=None,
                    help="worker processes (default: min(2, CPU count))")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--protocol", default=None,
+                   help="atari: noops (30 no-op starts, DQN-Zoo) or sticky (p = 0.25, "
+                        "Dopamine); default: the preset's (noops)")
+    r.add_argument("--games", default=None,
+                   help="atari, pong-schedules: comma-separated games (e.g. Pong,Breakout) or "
+                        "'all' for the 55 of Table A.2; default: the preset's")
 
     sub.add_parser("list", help="list algorithms, studies and presets")
     return parser
@@ -347,8 +364,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             f"unknown study {args.study!r}; choose from {', '.join(STUDIES)}")
     require(args.workers is None or args.workers >= 1, "--workers must be >= 1")
     fn, _ = _study(args.study)
+    extra = {}
+    if args.protocol is not None or args.games is not None:
+        require(args.study in ATARI_STUDIES,
+                f"--protocol and --games apply to {', '.join(ATARI_STUDIES)}, not {args.study}")
+        games = None
+        if args.games is not None:
+            games = "all" if args.games == "all" else [g for g in args.games.split(",") if g]
+            require(games == "all" or len(games) >= 1, "--games needs at least one game")
+        extra = {"overrides": {"protocol": args.protocol, "games": games}}
     t0 = time.perf_counter()
-    results = fn(args.preset, args.out, quiet=args.quiet, workers=args.workers)
+    results = fn(args.preset, args.out, quiet=args.quiet, workers=args.workers, **extra)
     print(results["table_md"], end="")
     print(f"\nwrote {args.out}/ (results.json, table.md, metrics.csv, config.json, PNGs) "
           f"in {time.perf_counter() - t0:.0f} s")

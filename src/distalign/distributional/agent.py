@@ -74,6 +74,9 @@ class QuantileAgent:
         self.n_actions = n_actions
         self.device = torch.device(base.device)
         self.discrete_obs, in_dim, obs_shape = obs_layout(obs_space)
+        self.obs_shape = obs_shape
+        self.obs_dtype = (torch.int64 if self.discrete_obs else torch.uint8
+                          if np.dtype(obs_space.dtype) == np.uint8 else torch.float32)
         self.in_dim = in_dim
         self.net = BatchedQuantileMLP(in_dim, n_actions, base.n_quantiles, base.hidden, seeds,
                                       self.device)
@@ -88,7 +91,7 @@ class QuantileAgent:
         # Evaluation draws from its own stream, so evaluating never changes training.
         self.eval_gen = torch.Generator().manual_seed(int(mix) + 1)
         self.replay = RunReplay(self.n_runs, max(1, min(base.memory_size, capacity)), obs_shape,
-                                self.discrete_obs, self.device)
+                                self.discrete_obs, self.device, self.obs_dtype)
         # Finite observation spaces no larger than a minibatch: evaluate the network once on
         # every state and index into it (exactly the same outputs, far fewer FLOPs).
         self._eye = None
@@ -99,6 +102,10 @@ class QuantileAgent:
         self._dirichlet_pos = 0
         self.t = 0
         self.updates = 0
+        # Learning pauses until step learn_from: set when a checkpoint without replay is
+        # loaded, so the refilled buffer holds start_steps transitions before updates resume.
+        self.learn_from = 0
+        self.replay_restored = True
         self._draw: dict = {}
         self.last_loss = float("nan")
 
@@ -163,8 +170,8 @@ class QuantileAgent:
 
     def to_tensor(self, obs) -> torch.Tensor:
         """Observations of R runs (numpy) -> tensor (R, 1, ...)."""
-        dtype = torch.int64 if self.discrete_obs else torch.float32
-        return torch.as_tensor(np.asarray(obs), dtype=dtype, device=self.device).unsqueeze(1)
+        return torch.as_tensor(np.asarray(obs), dtype=self.obs_dtype,
+                               device=self.device).unsqueeze(1)
 
     # ---------------------------------------------------------------------------- criterion
     def draw(self, t: int) -> dict:
@@ -250,7 +257,7 @@ class QuantileAgent:
     def observe(self, obs, actions, rewards, next_obs, terminated) -> None:
         """Store step t's transitions, then update / sync the target as scheduled."""
         dev = self.device
-        odt = torch.int64 if self.discrete_obs else torch.float32
+        odt = self.obs_dtype
         self.replay.add(torch.as_tensor(np.asarray(obs), dtype=odt, device=dev),
                         torch.as_tensor(np.asarray(actions), dtype=torch.int64, device=dev),
                         torch.as_tensor(np.asarray(rewards), dtype=torch.float32, device=dev),
@@ -258,7 +265,8 @@ class QuantileAgent:
                         torch.as_tensor(np.asarray(terminated), dtype=torch.float32, device=dev))
         self.t += 1
         cfg = self.cfg
-        if self.t > cfg.start_steps and self.t % cfg.update_interval == 0:
+        if (self.t > cfg.start_steps and self.t > self.learn_from
+                and self.t % cfg.update_interval == 0):
             self.update()
         if self.t % cfg.target_update_interval == 0:
             self.sync_target()
@@ -330,23 +338,33 @@ class QuantileAgent:
         return self.quantiles(self.net, self.to_tensor(obs)).squeeze(1).cpu().numpy()
 
     # ---------------------------------------------------------------------------- checkpoint
-    def state_dict(self) -> dict:
-        return {"net": self.net.state_dict(), "target": self.target_net.state_dict(),
-                "opt": self.opt.state_dict(), "replay": self.replay.state_dict(),
-                "gen": self.gen.get_state(), "eval_gen": self.eval_gen.get_state(),
-                "dirichlet": self._dirichlet, "dirichlet_pos": torch.tensor(self._dirichlet_pos),
-                "t": torch.tensor(self.t),
-                "updates": torch.tensor(self.updates)}
+    def state_dict(self, include_replay: bool = True) -> dict:
+        """Everything a resumed run needs; ``include_replay=False`` leaves the replay out
+        (Atari's 1M-transition buffer is tens of GB)."""
+        sd = {"net": self.net.state_dict(), "target": self.target_net.state_dict(),
+              "opt": self.opt.state_dict(),
+              "gen": self.gen.get_state(), "eval_gen": self.eval_gen.get_state(),
+              "dirichlet": self._dirichlet, "dirichlet_pos": torch.tensor(self._dirichlet_pos),
+              "t": torch.tensor(self.t), "updates": torch.tensor(self.updates),
+              "learn_from": torch.tensor(self.learn_from)}
+        if include_replay:
+            sd["replay"] = self.replay.state_dict()
+        return sd
 
     def load_state_dict(self, sd: dict) -> None:
         self.net.load_state_dict(sd["net"])
         self.target_net.load_state_dict(sd["target"])
         self._target_cache = None
         self.opt.load_state_dict(sd["opt"])
-        self.replay.load_state_dict(sd["replay"])
+        self.replay_restored = "replay" in sd
+        if self.replay_restored:
+            self.replay.load_state_dict(sd["replay"])
         self.gen.set_state(sd["gen"])
         self.eval_gen.set_state(sd["eval_gen"])
         self._dirichlet = sd["dirichlet"]
         self._dirichlet_pos = int(sd["dirichlet_pos"])
         self.t = int(sd["t"])
         self.updates = int(sd["updates"])
+        self.learn_from = int(sd.get("learn_from", 0))
+        if not self.replay_restored:
+            self.learn_from = self.t + max(self.cfg.start_steps, self.cfg.batch_size)

@@ -38,7 +38,11 @@ ALGORITHMS: dict[str, Algorithm] = {
                              "PQR ablation: p-DLTV's schedule sqrt(log t / t)"),
     "pqr-sqrtlog-opt": Algorithm("pqr", False, "sqrt_log", "opt",
                                  "PQR ablation: sqrt(log t / t) + OPT (DLTV-like)"),
+    "iqn": Algorithm("greedy", True, summary="IQN (Dabney et al. 2018), epsilon-greedy on the "
+                                             "mean of K sampled quantiles; a baseline"),
 }
+
+TORSOS = ("auto", "mlp", "nature", "minatar")
 
 TARGET_ACTIONS = ("criterion", "greedy")
 
@@ -77,6 +81,13 @@ class AgentConfig:
         "algorithm boxes, Alg. 1/2, and PDBOO's a*(xi)) or 'greedy' (argmax of the mean; the "
         "criterion then only picks behaviour actions). qrdqn always uses greedy.",
     )
+    torso: str = _f("auto", "network torso: auto (mlp for vectors, nature for 4x84x84 Atari "
+                    "frames, minatar for Cx10x10), mlp, nature (Mnih et al. 2015) or minatar "
+                    "(Young & Tian 2019)")
+    iqn_n: int = _f(64, "IQN: sampled levels tau per prediction, N (Dabney et al. 2018)")
+    iqn_n_prime: int = _f(64, "IQN: sampled levels tau' per target, N'")
+    iqn_k: int = _f(32, "IQN: sampled levels for acting and for the target action, K")
+    iqn_embedding: int = _f(64, "IQN: cosine-embedding size n of Eq. 4 (Dabney et al.)")
     loss_backend: str = _f("auto", "quantile Huber implementation: " + ", ".join(BACKENDS))
     device: str = _f("cpu", "torch device (cpu, cuda, cuda:0, ...)")
 
@@ -104,6 +115,9 @@ class AgentConfig:
         require(self.beta > 0, f"beta must be > 0, got {self.beta}")
         require(self.target_action in TARGET_ACTIONS,
                 f"target_action must be one of {TARGET_ACTIONS}, got {self.target_action!r}")
+        require(self.torso in TORSOS, f"torso must be one of {TORSOS}, got {self.torso!r}")
+        for name in ("iqn_n", "iqn_n_prime", "iqn_k", "iqn_embedding"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
         require(self.loss_backend in BACKENDS,
                 f"loss_backend must be one of {BACKENDS}, got {self.loss_backend!r}")
 
@@ -125,7 +139,21 @@ PRESETS: dict[str, dict] = {
     # Table A.1, N-Chain column (the dataclass defaults).
     "nchain": {},
     # Table A.1, LunarLander column.
+    # The text is silent on LunarLander's network; (256, 256) is our choice.
     "lunarlander": dict(batch_size=128, n_quantiles=170, hidden=(256, 256), memory_size=100_000,
                         lr=1.5e-3, gamma=0.99, update_interval=1, target_update_interval=1,
                         start_steps=10_000, eps_decay_steps=100_000, delta0=5e4),
+    # Table A.1, Atari column, with QR-DQN's Nature CNN (Dabney et al. 2018b). Adam epsilon
+    # 0.01/32 is QR-DQN's; the text is silent on it. IQN keeps its own N, N', K (64/64/32).
+    "atari": dict(batch_size=32, n_quantiles=200, torso="nature", memory_size=1_000_000,
+                  lr=5e-5, gamma=0.99, update_interval=4, target_update_interval=10_000,
+                  start_steps=50_000, eps_decay_steps=250_000, delta0=1e6),
+    # MinAtar: the text has no MinAtar column. Young & Tian's (2019) DQN protocol for what it
+    # fixes (batch 32, replay 1e5, target update 1e3, 5e3 start steps, epsilon annealed over
+    # 1e5 steps, one update per step), Table A.1's Atari column for the quantile settings
+    # (N = 200), Adam (lr 1e-4; Young & Tian used RMSProp 2.5e-4) and the LunarLander column's
+    # Delta_0 (a run of similar length). Our choices, stated.
+    "minatar": dict(batch_size=32, n_quantiles=200, torso="minatar", memory_size=100_000,
+                    lr=1e-4, gamma=0.99, update_interval=1, target_update_interval=1_000,
+                    start_steps=5_000, eps_decay_steps=100_000, delta0=5e4),
 }

@@ -50,7 +50,8 @@ def midpoint_taus(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
 def _check(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: float) -> None:
     require(pred.dim() == 2 and target.dim() == 2, "pred and target must be (M, N) and (M, N')")
     require(pred.shape[0] == target.shape[0], "pred and target need the same batch size")
-    require(taus.shape == (pred.shape[1],), "taus must have one level per predicted quantile")
+    require(taus.shape in ((pred.shape[1],), tuple(pred.shape)),
+            "taus must have one level per predicted quantile: shape (N,) or, per sample, (M, N)")
     require(kappa >= 0, f"kappa must be >= 0, got {kappa}")
     if target.requires_grad:
         raise RuntimeError("targets must be detached (they come from the target network)")
@@ -59,7 +60,10 @@ def _check(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: 
 def quantile_huber_loss_naive(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor,
                               kappa: float = 1.0,
                               sample_weights: torch.Tensor | None = None) -> torch.Tensor:
-    """Reference pairwise implementation of the loss above (Sec. 3.1.2): O(N N') memory."""
+    """Reference pairwise implementation of the loss above (Sec. 3.1.2): O(N N') memory.
+
+    ``taus`` is (N,) for fixed levels (QR-DQN) or (M, N), one row of levels per sample, for
+    levels drawn per sample (IQN, Dabney et al. 2018 Eq. 3)."""
     _check(pred, target, taus, kappa)
     u = target.unsqueeze(1) - pred.unsqueeze(2)  # (M, N, N'): u_ij = T theta_j - theta_i
     if kappa > 0:
@@ -67,7 +71,8 @@ def quantile_huber_loss_naive(pred: torch.Tensor, target: torch.Tensor, taus: to
         lk = torch.where(au <= kappa, 0.5 * u * u, kappa * (au - 0.5 * kappa))
     else:
         lk = u.abs()
-    w = (taus.view(1, -1, 1) - (u < 0).to(pred.dtype)).abs()
+    levels = taus.unsqueeze(0) if taus.dim() == 1 else taus
+    w = (levels.unsqueeze(-1).to(pred.dtype) - (u < 0).to(pred.dtype)).abs()
     per_sample = (w * lk).mean(dim=2).sum(dim=1)
     if sample_weights is None:
         return per_sample.mean()
@@ -235,7 +240,7 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Te
     """Quantile Huber loss of Sec. 3.1.2 / Alg. 1 ("sum over i, mean over j", batch mean).
 
     ``pred`` (M, N) requires grad; ``target`` (M, N') is a constant; ``taus`` (N,) the
-    levels tau_hat_i. ``backend``: ``auto`` (numba on CPU, torch elsewhere), ``numba``,
+    levels tau_hat_i, or (M, N) levels drawn per sample (IQN; then the pairwise form runs). ``backend``: ``auto`` (numba on CPU, torch elsewhere), ``numba``,
     ``torch`` or ``naive`` (the pairwise reference). All give the same value and gradient up
     to floating-point rounding.
 
@@ -251,7 +256,9 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Te
     _check(pred, target, taus, kappa)
     if sample_weights is not None:
         require(sample_weights.shape == (pred.shape[0],), "sample_weights must have shape (M,)")
-    if backend == "naive":
+    if backend == "naive" or taus.dim() == 2:
+        # Per-sample levels (IQN): the pairwise form. At IQN's N = N' = 64 its (M, N, N')
+        # tensor is small, and the sorted-prefix algebra would need a sort per row anyway.
         return quantile_huber_loss_naive(pred, target, taus, kappa, sample_weights)
     if backend == "auto":
         backend = "numba" if (pred.device.type == "cpu" and _nb is not None) else "torch"

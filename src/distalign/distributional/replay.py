@@ -2,7 +2,8 @@
 
 All runs add one transition per agent step, so they share one write pointer and one size;
 each run samples its own minibatch indices. Discrete observations are stored as int64 state
-indices (one-hot expansion happens in the learner), others as float32 arrays.
+indices (one-hot expansion happens in the learner), byte images (Atari, MinAtar) as uint8,
+others as float32 arrays.
 """
 
 from __future__ import annotations
@@ -14,10 +15,13 @@ from distalign.errors import require
 
 class RunReplay:
     def __init__(self, n_runs: int, capacity: int, obs_shape: tuple[int, ...], discrete_obs: bool,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", obs_dtype: torch.dtype | None = None):
+        """``obs_dtype`` defaults to int64 (state indices) or float32; image observations
+        pass uint8 and take a quarter of the memory (Atari frames are bytes)."""
         self.n_runs = n_runs
         self.capacity = capacity
-        obs_dtype = torch.int64 if discrete_obs else torch.float32
+        if obs_dtype is None:
+            obs_dtype = torch.int64 if discrete_obs else torch.float32
         shape = (n_runs, capacity) if discrete_obs else (n_runs, capacity, *obs_shape)
         self.obs = torch.zeros(shape, dtype=obs_dtype, device=device)
         self.next_obs = torch.zeros(shape, dtype=obs_dtype, device=device)

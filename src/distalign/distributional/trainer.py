@@ -7,6 +7,7 @@ checkpointing; the learning rule lives entirely in :class:`QuantileAgent`.
 from __future__ import annotations
 
 import io
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -63,8 +64,11 @@ def _reset_seeds(env, seeds: Sequence[int], offset: int):
 
 def evaluate(agent: QuantileAgent, env_id: str, seeds: Sequence[int],
              env_kwargs: Sequence[dict] | None, episodes: int) -> np.ndarray:
-    """Mean undiscounted return of ``episodes`` evaluation episodes per run (epsilon_eval)."""
-    env = make_run_envs(env_id, seeds, env_kwargs)
+    """Mean undiscounted return of ``episodes`` evaluation episodes per run (epsilon_eval).
+
+    The environments are built in ``eval`` mode: Atari scores are the raw game score, not the
+    clipped rewards the learner sees (Table A.2 reports raw scores)."""
+    env = make_run_envs(env_id, seeds, env_kwargs, mode="eval")
     obs, _ = env.reset(seed=_reset_seeds(env, seeds, 0))
     r = len(seeds)
     done = np.zeros(r, dtype=int)
@@ -90,12 +94,16 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
           log_every: int = 100, checkpoint: Path | None = None,
           checkpoint_interval: int = 0,
           on_eval: Callable[[int, np.ndarray], None] | None = None,
+          checkpoint_replay: bool = True,
           ) -> tuple[QuantileAgent, TrainLog]:
     """Train R = len(seeds) independent runs for ``steps`` agent steps each.
 
     With ``checkpoint`` set, the agent state and the logs are saved every
     ``checkpoint_interval`` steps and, if the file exists, training resumes from it. The
     environments restart with a fresh episode on resume (their internal state is not saved).
+    ``checkpoint_replay=False`` leaves the replay buffer out of the checkpoint; a run resumed
+    from such a checkpoint says so on stderr, starts with an empty buffer and waits
+    ``max(start_steps, batch_size)`` steps (acting with its learned policy) before learning.
     """
     require(steps >= 1, f"steps must be >= 1, got {steps}")
     require(len(seeds) == len(configs), "one seed per config")
@@ -108,6 +116,10 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
                    episodes=[[] for _ in range(r)])
     if checkpoint is not None and Path(checkpoint).exists():
         _load(checkpoint, agent, log)
+        if not agent.replay_restored:
+            print(f"distalign: {checkpoint} holds no replay buffer: resuming at step {agent.t} "
+                  f"with an empty buffer; learning resumes at step {agent.learn_from}",
+                  file=sys.stderr)
     obs, _ = env.reset(seed=_reset_seeds(env, seeds, agent.t))
     ep_ret = np.zeros(r)
     start = time.perf_counter() - log.seconds
@@ -142,7 +154,7 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
                 on_eval(t, scores)
         if checkpoint is not None and checkpoint_interval and t % checkpoint_interval == 0:
             log.seconds = time.perf_counter() - start
-            _save(checkpoint, agent, log)
+            _save(checkpoint, agent, log, checkpoint_replay)
         if t % TRIM_EVERY == 0:
             trim_heap()
         bar.update(t)
@@ -152,9 +164,11 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
     return agent, log
 
 
-def _save(path: Path, agent: QuantileAgent, log: TrainLog) -> None:
+def _save(path: Path, agent: QuantileAgent, log: TrainLog, replay: bool = True) -> None:
     eps = [torch.tensor(e, dtype=torch.float64).reshape(-1, 2) for e in log.episodes]
-    payload = {"agent": agent.state_dict(), "actions": torch.from_numpy(log.actions),
+    evals = torch.tensor([[s, *v] for s, v in log.evals], dtype=torch.float64)
+    payload = {"agent": agent.state_dict(include_replay=replay),
+               "actions": torch.from_numpy(log.actions), "evals": evals,
                "states": torch.from_numpy(log.states) if log.states is not None else None,
                "episodes": eps, "losses": torch.tensor(log.losses, dtype=torch.float64),
                "seconds": torch.tensor(log.seconds)}
@@ -175,4 +189,6 @@ def _load(path: Path, agent: QuantileAgent, log: TrainLog) -> None:
         log.states[:n] = payload["states"].numpy()[:n]
     log.episodes = [[(int(a), float(b)) for a, b in e.tolist()] for e in payload["episodes"]]
     log.losses = [(int(a), float(b)) for a, b in payload["losses"].reshape(-1, 2).tolist()]
+    if "evals" in payload:
+        log.evals = [(int(row[0]), row[1:]) for row in payload["evals"].tolist()]
     log.seconds = float(payload["seconds"])

@@ -1,9 +1,24 @@
 """Resolve an environment name to R synchronous sub-environments (one per run).
 
-``nchain`` (or ``distalign/NChain-v0``) gives the numpy-vectorised N-Chain with per-run
-reward settings; any other registered gymnasium id with a discrete action space gives a
-``gymnasium.vector.SyncVectorEnv`` of R copies. Both use same-step autoreset, so a step that
-ends an episode returns the reset observation and keeps the true last one in
+Names and the protocol each one fixes (never a registry default):
+
+- ``nchain`` (or ``distalign/NChain-v0``): the numpy-vectorised N-Chain of Fig. 3.4 with
+  per-run reward settings.
+- ``LunarLander-v3`` (alias ``lunarlander``): gymnasium 1.x's name for the dissertation's
+  LunarLander-v2 (Fig. 3.8; the v2 id was removed when Box2D's rendering was fixed). We pin
+  the discrete lander without wind and the 1,000-step time limit, reported as truncation.
+  ``LunarLander-v2`` is refused with a pointer to v3.
+- ``minatar:<game>`` (``asterix``, ``breakout``, ``freeway``, ``seaquest``,
+  ``space_invaders``): MinAtar with its own defaults made explicit (``envs.minatar``).
+- ``atari:<Game>:<protocol>`` with protocol ``noops`` (30 random no-op starts, no sticky
+  actions: DQN-Zoo) or ``sticky`` (p = 0.25, no no-op starts: Dopamine, Machado et al.): the
+  protocol must be named; ``envs.atari`` holds the preprocessing.
+- any other registered gymnasium id with a discrete action space: a
+  ``gymnasium.vector.SyncVectorEnv`` of R copies with that id's registry settings.
+
+``mode="eval"`` builds evaluation environments: for Atari the rewards are the raw game score
+(learning clips them); elsewhere it changes nothing. All vector envs use same-step autoreset:
+a step that ends an episode returns the reset observation and keeps the true last one in
 ``info["final_obs"]``.
 """
 
@@ -14,14 +29,31 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
-from distalign.errors import UserError
+from distalign.errors import UserError, require
 
 NCHAIN_NAMES = ("nchain", "distalign/NChain-v0")
+LUNAR_NAMES = ("LunarLander-v3", "lunarlander")
+LUNAR_PROTOCOL = {"continuous": False, "enable_wind": False, "max_episode_steps": 1000}
+MODES = ("train", "eval")
 
 
-def make_run_envs(env_id: str, seeds: Sequence[int],
-                  env_kwargs: Sequence[dict] | None = None) -> gym.vector.VectorEnv:
-    """R sub-environments, sub-env r configured by ``env_kwargs[r]``."""
+def describe(env_id: str) -> str:
+    """One line naming the environment family an id resolves to (for ``distalign list``)."""
+    if env_id in NCHAIN_NAMES:
+        return "N-Chain (Fig. 3.4)"
+    if env_id in LUNAR_NAMES:
+        return "LunarLander-v3, discrete, no wind, 1,000-step limit"
+    if env_id.startswith("minatar:"):
+        return f"MinAtar {env_id.split(':', 1)[1]}"
+    if env_id.startswith("atari:"):
+        return f"Atari {env_id.split(':', 1)[1]}"
+    return f"gymnasium {env_id}"
+
+
+def make_run_envs(env_id: str, seeds: Sequence[int], env_kwargs: Sequence[dict] | None = None,
+                  mode: str = "train") -> gym.vector.VectorEnv:
+    """R sub-environments, sub-env r configured by ``env_kwargs[r]`` and seeded by ``seeds[r]``."""
+    require(mode in MODES, f"mode must be one of {MODES}, got {mode!r}")
     n = len(seeds)
     kwargs = list(env_kwargs) if env_kwargs is not None else [{} for _ in range(n)]
     if len(kwargs) != n:
@@ -34,9 +66,31 @@ def make_run_envs(env_id: str, seeds: Sequence[int],
         except TypeError as e:
             raise UserError(f"bad N-Chain option: {e}") from None
         return NChainVectorEnv(specs, seed=int(seeds[0]))
+    if env_id.startswith("minatar:"):
+        from distalign.envs.minatar import make_minatar_vector
+
+        _same_kwargs(env_id, kwargs)
+        return make_minatar_vector(env_id.split(":", 1)[1], list(seeds), **kwargs[0])
+    if env_id.startswith("atari:"):
+        parts = env_id.split(":")
+        require(len(parts) == 3 and parts[2] != "",
+                f"Atari needs an explicit protocol: atari:<Game>:noops or atari:<Game>:sticky, "
+                f"got {env_id!r}")
+        from distalign.envs.atari import make_atari_vector
+
+        _same_kwargs(env_id, kwargs)
+        return make_atari_vector(parts[1], parts[2], list(seeds), mode=mode, **kwargs[0])
+    if env_id == "LunarLander-v2":
+        raise UserError("LunarLander-v2 is called LunarLander-v3 in gymnasium 1.x (same task); "
+                        "use --env LunarLander-v3")
+    if env_id in LUNAR_NAMES:
+        _require_box2d()
+        env_id = "LunarLander-v3"
+        kwargs = [{**LUNAR_PROTOCOL, **kw} for kw in kwargs]
     if env_id not in gym.registry:
-        raise UserError(f"unknown environment {env_id!r}: not 'nchain' and not a registered "
-                        "gymnasium id (see gymnasium.pprint_registry())")
+        raise UserError(f"unknown environment {env_id!r}: not nchain, LunarLander-v3, "
+                        "minatar:<game>, atari:<Game>:<protocol> or a registered gymnasium id "
+                        "(see gymnasium.pprint_registry())")
 
     def factory(kw):
         return lambda: gym.make(env_id, **kw)
@@ -52,6 +106,18 @@ def make_run_envs(env_id: str, seeds: Sequence[int],
     probe.close()
     return gym.vector.SyncVectorEnv([factory(kw) for kw in kwargs],
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def _same_kwargs(env_id: str, kwargs: list[dict]) -> None:
+    require(all(kw == kwargs[0] for kw in kwargs),
+            f"{env_id}: runs trained together must share their environment options")
+
+
+def _require_box2d() -> None:
+    try:
+        import Box2D  # noqa: F401
+    except ImportError:
+        raise UserError("LunarLander needs Box2D: pip install 'distalign[box2d]'") from None
 
 
 def final_observations(obs: np.ndarray, ended: np.ndarray, info: dict) -> np.ndarray:

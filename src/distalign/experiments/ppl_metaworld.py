@@ -42,20 +42,21 @@ PRESETS = {
               "pairings": ["dense"], "seeds": 1, "segments": {"dense": 8, "sparse": 16},
               "segment_length": 16, "sigmas": {"p20": 0.1, "p50": 0.05},
               "hidden": [32, 32], "batch": 8, "bc_steps": 20, "steps": 40, "warmup": 5,
-              "eval_every": 30, "eval_episodes": 1, "lookahead": 2, "lr": 1e-3},
+              "eval_every": 30, "eval_episodes": 1, "lookahead": 2, "lr": 1e-3,
+              "calibrate_episodes": 4},
     "quick": {"tasks": ["button-press", "drawer-open"], "kinds": ["homogeneous",
                                                                     "heterogeneous"],
               "pairings": ["dense"], "seeds": 2, "segments": {"dense": 512, "sparse": 4096},
               "segment_length": 64, "sigmas": None, "hidden": [256, 256], "batch": 32,
               "bc_steps": 2000, "steps": 8000, "warmup": 500, "eval_every": 2000,
-              "eval_episodes": 10, "lookahead": 4, "lr": 1e-4},
+              "eval_episodes": 10, "lookahead": 4, "lr": 1e-4, "calibrate_episodes": 40},
     "paper": {"tasks": ["bin-picking", "button-press", "door-open", "drawer-open",
                         "plate-slide", "sweep-into"], "kinds": ["homogeneous", "heterogeneous"],
               "pairings": ["dense", "sparse"], "seeds": 4,
               "segments": {"dense": 2500, "sparse": 20000}, "segment_length": 64,
               "sigmas": None, "hidden": [256, 256], "batch": 96, "bc_steps": 200_000,
               "steps": 300_000, "warmup": 10_000, "eval_every": 5000, "eval_episodes": 25,
-              "lookahead": 4, "lr": 1e-4},
+              "lookahead": 4, "lr": 1e-4, "calibrate_episodes": 100},
 }
 
 
@@ -125,7 +126,8 @@ def run_ppl_metaworld(preset: str, out: Path, quiet: bool = False, workers: int 
                 data[task, kind, pairing] = generate(
                     task, kind, pairing, int(p["segments"][pairing]), d, seed=0,
                     sigmas=p["sigmas"], segment_length=int(p["segment_length"]),
-                    workers=workers, quiet=quiet, behaviour=p.get("behaviour", "biased"))
+                    workers=workers, quiet=quiet, behaviour=p.get("behaviour", "biased"),
+                    calibrate_episodes=int(p["calibrate_episodes"]))
                 for method in METHODS:
                     for seed in seeds:
                         key = f"{task}__{kind}__{pairing}__{method}__s{seed}"

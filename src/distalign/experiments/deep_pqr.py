@@ -1,0 +1,297 @@
+"""Chapter 3 at scale: ``reproduce lunarlander | minatar | atari | pong-schedules``.
+
+Every study trains each (environment, algorithm) cell as one job with all its seeds batched
+into one learner (``QuantileAgent`` trains R independent runs in one set of tensor ops), with
+periodic evaluation episodes at epsilon_eval = 0.001 (Table A.1). Jobs are resumable twice
+over: a finished cell is a part file under ``OUT/parts/``, and an unfinished one checkpoints
+every ``checkpoint_every`` steps under ``OUT/checkpoints/`` and continues from there. Atari
+checkpoints leave the replay out unless ``checkpoint_replay`` (1M frames of replay are tens of
+GB); a run resumed without it refills its replay before learning again and says so.
+
+Reported for each cell: the final evaluation score (mean +- std over seeds) and the best one
+(the maximum over evaluations of each seed's score, averaged over seeds; Tables 3.2 and A.2/A.3
+report best scores -- labelled as such everywhere). Atari adds human-normalised scores
+(Table A.2's RANDOM / HUMAN), their mean, median, IQM and optimality gap with stratified
+bootstrap 95 % intervals (rliable), and a per-game raw-score table shaped like Table A.2/A.3
+with the dissertation's reported columns beside ours.
+
+Presets: ``smoke`` (seconds; tiny networks; tests), ``quick`` (this 2-core machine; each
+study's docstring line in ``PRESETS`` says what it covers) and ``paper`` (the dissertation's
+scale: 3 seeds; Atari 50M frames = 12.5M agent steps; that needs a cluster -- run it with
+``distalign sweep``, whose trials are ``distalign train`` runs with the same settings).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from distalign.errors import require
+from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.io import save_figure, write_config, write_csv, write_json, write_text
+
+LABELS = {"pqr": "PQR", "pdltv": "p-DLTV", "dltv": "DLTV", "qrdqn": "QR-DQN", "iqn": "IQN",
+          "pqr-fixed": "1/t^0", "pqr-opt": "OPT", "pqr-sqrtlog": "sqrt(log t/t)",
+          "pqr-sqrtlog-opt": "sqrt(log t/t) + OPT"}
+
+# Small learner settings for smoke presets: they make a run take seconds, nothing more.
+_TINY = {"n_quantiles": 8, "hidden": [16], "batch_size": 8, "start_steps": 50,
+         "eps_decay_steps": 100, "target_update_interval": 20, "iqn_n": 8, "iqn_n_prime": 8,
+         "iqn_k": 4, "iqn_embedding": 8}
+
+STUDY_PRESETS = {
+    "lunarlander": {
+        # quick: Fig. 3.8's four algorithms, 3 seeds, 60k steps at Table A.1's setting.
+        "smoke": {"envs": ["LunarLander-v3"], "algos": ["pqr", "qrdqn"], "seeds": 2,
+                  "steps": 300, "eval_every": 150, "eval_episodes": 1, "preset": "lunarlander",
+                  "agent": _TINY},
+        "quick": {"envs": ["LunarLander-v3"], "algos": ["pqr", "pdltv", "dltv", "qrdqn"],
+                  "seeds": 3, "steps": 60_000, "eval_every": 10_000, "eval_episodes": 5,
+                  "preset": "lunarlander", "agent": {}},
+        # The text gives no LunarLander training length; 500k steps is our choice.
+        "paper": {"envs": ["LunarLander-v3"], "algos": ["pqr", "pdltv", "dltv", "qrdqn"],
+                  "seeds": 3, "steps": 500_000, "eval_every": 10_000, "eval_episodes": 10,
+                  "preset": "lunarlander", "agent": {}},
+    },
+    "minatar": {
+        # quick: all five games, PQR / QR-DQN / IQN / DLTV, 2 seeds, 20k steps (learning has
+        # started, nothing has converged: Young & Tian train 5M frames).
+        "smoke": {"envs": ["minatar:breakout"], "algos": ["pqr", "iqn"], "seeds": 1,
+                  "steps": 200, "eval_every": 100, "eval_episodes": 1, "preset": "minatar",
+                  "agent": _TINY},
+        "quick": {"envs": [f"minatar:{g}" for g in ("asterix", "breakout", "freeway",
+                                                    "seaquest", "space_invaders")],
+                  "algos": ["pqr", "qrdqn", "iqn", "dltv"], "seeds": 2, "steps": 20_000,
+                  "eval_every": 5_000, "eval_episodes": 5, "preset": "minatar", "agent": {}},
+        "paper": {"envs": [f"minatar:{g}" for g in ("asterix", "breakout", "freeway",
+                                                    "seaquest", "space_invaders")],
+                  "algos": ["pqr", "qrdqn", "iqn", "dltv"], "seeds": 5, "steps": 5_000_000,
+                  "eval_every": 100_000, "eval_episodes": 10, "preset": "minatar",
+                  "agent": {}},
+    },
+    "atari": {
+        # quick: Pong (or --games), PQR and QR-DQN, 1 seed, 100k agent steps = 400k frames,
+        # with learning from step 10k and a target copy every 2k steps so that something
+        # happens in that budget (Table A.1: 50k and 10k). A pipeline check, not a result.
+        "smoke": {"games": ["Pong"], "algos": ["pqr", "qrdqn"], "seeds": 1, "steps": 120,
+                  "eval_every": 120, "eval_episodes": 1, "preset": "atari",
+                  "agent": {**_TINY, "torso": "nature", "update_interval": 4},
+                  "env_kwargs": {"max_frames": 2_000}},
+        "quick": {"games": ["Pong"], "algos": ["pqr", "qrdqn"], "seeds": 1, "steps": 100_000,
+                  "eval_every": 25_000, "eval_episodes": 2, "preset": "atari",
+                  "agent": {"start_steps": 10_000, "target_update_interval": 2_000,
+                            "memory_size": 100_000, "eps_decay_steps": 50_000}},
+        "paper": {"games": "all", "algos": ["pqr", "qrdqn", "iqn"], "seeds": 3,
+                  "steps": 12_500_000, "eval_every": 250_000, "eval_episodes": 10,
+                  "preset": "atari", "agent": {}},
+    },
+    "pong-schedules": {
+        # Fig. 3.11: PQR's schedule of Delta_t on Pong (no-ops, v4 in the text).
+        "smoke": {"games": ["Pong"], "algos": ["pqr", "pqr-fixed"], "seeds": 1, "steps": 120,
+                  "eval_every": 120, "eval_episodes": 1, "preset": "atari",
+                  "agent": {**_TINY, "torso": "nature", "update_interval": 4},
+                  "env_kwargs": {"max_frames": 2_000}, "protocol": "noops"},
+        "quick": {"games": ["Pong"], "algos": ["pqr", "pqr-fixed", "pqr-opt", "pqr-sqrtlog",
+                                               "pqr-sqrtlog-opt"], "seeds": 1,
+                  "steps": 100_000, "eval_every": 25_000, "eval_episodes": 2,
+                  "preset": "atari", "protocol": "noops",
+                  "agent": {"start_steps": 10_000, "target_update_interval": 2_000,
+                            "memory_size": 100_000, "eps_decay_steps": 50_000}},
+        "paper": {"games": ["Pong"], "algos": ["pqr", "pqr-fixed", "pqr-opt", "pqr-sqrtlog",
+                                               "pqr-sqrtlog-opt"], "seeds": 3,
+                  "steps": 2_500_000, "eval_every": 50_000, "eval_episodes": 10,
+                  "preset": "atari", "protocol": "noops", "agent": {}},
+    },
+}
+
+CHECKPOINT_EVERY = 25_000
+
+
+def train_cell(env_id: str, algo: str, preset: str, agent: dict, seeds: list[int], steps: int,
+               eval_every: int, eval_episodes: int, env_kwargs: dict, checkpoint: str,
+               checkpoint_every: int, checkpoint_replay: bool) -> dict[str, np.ndarray]:
+    """One (environment, algorithm) cell, all seeds in one batched learner; its curves."""
+    from distalign.distributional.config import PRESETS as AGENT_PRESETS
+    from distalign.distributional.config import AgentConfig
+    from distalign.distributional.trainer import train
+
+    values = {**AGENT_PRESETS[preset], **agent}
+    if "hidden" in values:
+        values["hidden"] = tuple(values["hidden"])
+    cfg = AgentConfig(algo=algo, **values)
+    _, log = train([cfg] * len(seeds), env_id, seeds, steps, [env_kwargs] * len(seeds),
+                   eval_interval=eval_every, eval_episodes=eval_episodes, progress=False,
+                   checkpoint=Path(checkpoint), checkpoint_interval=checkpoint_every,
+                   checkpoint_replay=checkpoint_replay)
+    evals = np.array([v for _, v in log.evals], dtype=np.float64).reshape(-1, len(seeds))
+    ends = [np.array(e, dtype=np.float64).reshape(-1, 2) for e in log.episodes]
+    return {"eval_steps": np.array([s for s, _ in log.evals], dtype=np.int64),
+            "eval_returns": evals,  # (evaluations, seeds)
+            "train_episodes": np.array([len(e) for e in ends]),
+            "seconds": np.array(log.seconds)}
+
+
+def _cells(study: str, p: dict) -> list[str]:
+    if study in ("lunarlander", "minatar"):
+        return list(p["envs"])
+    from distalign.envs.atari import GAMES_55, PROTOCOLS
+
+    protocol = p["protocol"]
+    require(protocol in PROTOCOLS, f"unknown Atari protocol {protocol!r}; choose from "
+            f"{', '.join(PROTOCOLS)}")
+    games = GAMES_55 if p["games"] == "all" else p["games"]
+    return [f"atari:{g}:{protocol}" for g in games]
+
+
+def run_deep(study: str, preset: str, out: Path, quiet: bool = False, workers: int | None = None,
+             overrides: dict | None = None) -> dict:
+    """Shared runner of the four studies; ``overrides`` may set games, protocol, steps..."""
+    p = check_preset(preset, STUDY_PRESETS[study])
+    p.setdefault("protocol", "noops")
+    p.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    out = Path(out)
+    cells = _cells(study, p)
+    seeds = list(range(int(p["seeds"])))
+    write_config(out, {"study": study, "preset": preset, **p, "cells": cells})
+    jobs, keys = [], []
+    for env_id in cells:
+        for algo in p["algos"]:
+            key = f"{env_id.replace(':', '_')}__{algo}"
+            jobs.append(Job(key, train_cell, dict(
+                env_id=env_id, algo=algo, preset=p["preset"], agent=p["agent"], seeds=seeds,
+                steps=int(p["steps"]), eval_every=int(p["eval_every"]),
+                eval_episodes=int(p["eval_episodes"]), env_kwargs=p.get("env_kwargs", {}),
+                checkpoint=str(out / "checkpoints" / f"{key}.pt"),
+                checkpoint_every=min(CHECKPOINT_EVERY, int(p["steps"])),
+                checkpoint_replay=not env_id.startswith("atari:"))))
+            keys.append((env_id, algo, key))
+    res = run_jobs(jobs, out, workers or default_workers(), not quiet, study)
+    results: dict = {"study": study, "preset": preset, "seeds": seeds,
+                     "statistics": "final = last evaluation; best = max over evaluations of "
+                                   "each seed's score, then the mean over seeds (the "
+                                   "dissertation's tables report best)",
+                     "eval_epsilon": 1e-3, "cells": {}}
+    rows = []
+    for env_id, algo, key in keys:
+        d = res[key]
+        ev = d["eval_returns"]
+        best = ev.max(axis=0)
+        results["cells"][f"{env_id}/{algo}"] = {
+            "env": env_id, "algo": algo, "eval_steps": d["eval_steps"].tolist(),
+            "eval_mean": ev.mean(axis=1).tolist(), "final": ev[-1].tolist(),
+            "final_mean": float(ev[-1].mean()), "final_std": float(ev[-1].std()),
+            "best": best.tolist(), "best_mean": float(best.mean()),
+            "best_std": float(best.std()), "seconds": float(d["seconds"])}
+        for i, st in enumerate(d["eval_steps"].tolist()):
+            for s, v in zip(seeds, ev[i].tolist(), strict=True):
+                rows.append({"env": env_id, "algo": algo, "seed": s, "step": st,
+                             "eval_return": v})
+    write_csv(out / "metrics.csv", rows)
+    table = _table(results, cells, p["algos"])
+    if study in ("atari", "pong-schedules"):
+        table += "\n" + _atari_summary(results, cells, p, seeds)
+    results["table_md"] = table
+    write_text(out / "table.md", table)
+    _curves(results, cells, p["algos"], out, study)
+    write_json(out / "results.json", results)
+    return results
+
+
+def _table(results: dict, cells: list[str], algos: list[str]) -> str:
+    lines = [f"# {results['study']} ({len(results['seeds'])} seeds, preset "
+             f"{results['preset']}): evaluation return, epsilon_eval = 0.001", "",
+             "final (last evaluation) / best (max over evaluations), mean ± std over seeds", "",
+             "| environment | " + " | ".join(LABELS.get(a, a) for a in algos) + " |",
+             "|---|" + "---|" * len(algos)]
+    for env_id in cells:
+        parts = []
+        for a in algos:
+            c = results["cells"][f"{env_id}/{a}"]
+            parts.append(f"{c['final_mean']:.1f} ± {c['final_std']:.1f} / "
+                         f"{c['best_mean']:.1f} ± {c['best_std']:.1f}")
+        lines.append(f"| {env_id} | " + " | ".join(parts) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _atari_summary(results: dict, cells: list[str], p: dict, seeds: list[int]) -> str:
+    """Human-normalised aggregates (rliable) and a raw-score table shaped like Table A.2/A.3."""
+    from distalign.envs.atari import REFERENCE_SCORES, REPORTED, human_normalized
+    from distalign.experiments.stats import aggregate_metrics, raw_score_table
+
+    games = [c.split(":")[1] for c in cells]
+    text = []
+    for stat in ("best", "final"):
+        scores = {}
+        for a in p["algos"]:
+            per_game = [results["cells"][f"{c}/{a}"][stat] for c in cells]  # games x seeds
+            scores[LABELS.get(a, a)] = np.array(
+                [[human_normalized(g, v) for v in vals] for g, vals in zip(games, per_game,
+                                                                          strict=True)]).T
+        agg = aggregate_metrics(scores, seed=0)
+        results[f"human_normalized_{stat}"] = {k: {m: list(v) for m, v in d.items()}
+                                               for k, d in agg.items()}
+        text += [f"## Human-normalised {stat} scores ({len(games)} games, {len(seeds)} seeds; "
+                 "stratified bootstrap 95 % CI)", "",
+                 "| algorithm | mean | median | IQM | optimality gap |", "|---|---|---|---|---|"]
+        for name, d in agg.items():
+            text.append(f"| {name} | " + " | ".join(
+                f"{d[m][0]:.3f} [{d[m][1]:.3f}, {d[m][2]:.3f}]"
+                for m in ("mean", "median", "iqm", "optimality_gap")) + " |")
+        text.append("")
+    measured = {LABELS.get(a, a) + " (ours, best)": {
+        c.split(":")[1]: results["cells"][f"{c}/{a}"]["best_mean"] for c in cells}
+        for a in p["algos"]}
+    reported = REPORTED.get(p["protocol"])
+    text.append(f"## Raw scores, protocol {p['protocol']} (reported columns: the dissertation's "
+                f"Table {'A.2' if p['protocol'] == 'noops' else 'A.3'}, 50M frames, best)")
+    text.append("")
+    text.append(raw_score_table(measured, REFERENCE_SCORES, reported, statistic_label="best"))
+    return "\n".join(text) + "\n"
+
+
+def _curves(results: dict, cells: list[str], algos: list[str], out: Path, study: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(len(cells), 5)
+    rows = -(-len(cells) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    for i, env_id in enumerate(cells):
+        ax = axes[i // cols][i % cols]
+        for a in algos:
+            c = results["cells"][f"{env_id}/{a}"]
+            ax.plot(c["eval_steps"], c["eval_mean"], label=LABELS.get(a, a))
+        ax.set_title(env_id, fontsize=8)
+        ax.set_xlabel("agent steps")
+    axes[0][0].set_ylabel("evaluation return (mean over seeds)")
+    axes[0][0].legend(fontsize=6)
+    for j in range(len(cells), rows * cols):
+        axes[j // cols][j % cols].axis("off")
+    save_figure(fig, out / f"{study}_curves.png")
+
+
+def run_lunarlander(preset: str, out: Path, quiet: bool = False, workers: int | None = None,
+                    overrides: dict | None = None) -> dict:
+    """Fig. 3.8: PQR, p-DLTV, DLTV and QR-DQN on LunarLander-v3 (the text's v2)."""
+    return run_deep("lunarlander", preset, out, quiet, workers, overrides)
+
+
+def run_minatar(preset: str, out: Path, quiet: bool = False, workers: int | None = None,
+                overrides: dict | None = None) -> dict:
+    """All five MinAtar games: PQR, QR-DQN, IQN, DLTV."""
+    return run_deep("minatar", preset, out, quiet, workers, overrides)
+
+
+def run_atari(preset: str, out: Path, quiet: bool = False, workers: int | None = None,
+              overrides: dict | None = None) -> dict:
+    """Table 3.2 / A.2 / A.3 shaped output for the games and frames that were run."""
+    return run_deep("atari", preset, out, quiet, workers, overrides)
+
+
+def run_pong_schedules(preset: str, out: Path, quiet: bool = False, workers: int | None = None,
+                       overrides: dict | None = None) -> dict:
+    """Fig. 3.11: PQR's Delta_t schedule ablation on Pong (no-ops protocol)."""
+    return run_deep("pong-schedules", preset, out, quiet, workers, overrides)
