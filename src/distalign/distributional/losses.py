@@ -240,8 +240,8 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Te
     """Quantile Huber loss of Sec. 3.1.2 / Alg. 1 ("sum over i, mean over j", batch mean).
 
     ``pred`` (M, N) requires grad; ``target`` (M, N') is a constant; ``taus`` (N,) the
-    levels tau_hat_i, or (M, N) levels drawn per sample (IQN; then the pairwise form runs). ``backend``: ``auto``
-    (numba on CPU, torch elsewhere), ``numba``,
+    levels tau_hat_i, or (M, N) levels drawn per sample (IQN; then the pairwise form
+    runs). ``backend``: ``auto`` (numba on CPU, torch elsewhere), ``numba``,
     ``torch`` or ``naive`` (the pairwise reference). All give the same value and gradient up
     to floating-point rounding.
 
