@@ -1,8 +1,8 @@
 """The ``distalign`` command.
 
 ``train`` runs one chapter-3 learner on one environment; ``lsvi`` runs one chapter-4 learner on
-an exact episodic MDP; ``reproduce`` runs a study of the dissertation; ``list`` shows what
-exists. The ``train`` / ``lsvi`` options are generated from ``AgentConfig`` / ``LSVIConfig``
+an exact episodic MDP; ``reproduce`` runs a study of the dissertation; ``sweep`` runs a grid of
+``train`` runs on Ray (local or a cluster); ``list`` shows what exists. The ``train`` / ``lsvi`` options are generated from ``AgentConfig`` / ``LSVIConfig``
 (their help texts are the field docs), so the CLI and the library cannot drift apart.
 
 User errors (unknown names, out-of-range values, bad files) print one line on stderr and exit
@@ -212,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="atari, pong-schedules: comma-separated games (e.g. Pong,Breakout) or "
                         "'all' for the 55 of Table A.2; default: the preset's")
 
+    from distalign.experiments.sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
     sub.add_parser("list", help="list algorithms, studies and presets")
     return parser
 
@@ -404,8 +407,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        from distalign.experiments.sweep import cmd_sweep
+
         return {"train": cmd_train, "lsvi": cmd_lsvi, "data": cmd_data,
-                "reproduce": cmd_reproduce, "list": cmd_list}[args.command](args)
+                "reproduce": cmd_reproduce, "sweep": cmd_sweep,
+                "list": cmd_list}[args.command](args)
     except UserError as e:
         print(f"distalign: error: {e}", file=sys.stderr)
         return 2
