@@ -2,7 +2,8 @@
 
 ``train`` runs one chapter-3 learner on one environment; ``lsvi`` runs one chapter-4 learner on
 an exact episodic MDP; ``reproduce`` runs a study of the dissertation; ``sweep`` runs a grid of
-``train`` runs on Ray (local or a cluster); ``list`` shows what exists. The ``train`` / ``lsvi`` options are generated from ``AgentConfig`` / ``LSVIConfig``
+``train`` runs on Ray (local or a cluster); ``list`` shows what exists. The ``train`` /
+``lsvi`` options are generated from ``AgentConfig`` / ``LSVIConfig``
 (their help texts are the field docs), so the CLI and the library cannot drift apart.
 
 User errors (unknown names, out-of-range values, bad files) print one line on stderr and exit
