@@ -60,6 +60,10 @@ PRESETS = {
 }
 
 
+TRAINING_KEYS = ("hidden", "batch", "bc_steps", "steps", "warmup", "eval_every",
+                 "eval_episodes", "lookahead", "lr")
+
+
 def evaluate_success(task: str, policy, episodes: int, seed: int) -> float:
     """Fraction of fresh episodes with success at any step, acting with the mean action."""
     from distalign.envs.metaworld import EPISODE_LENGTH, make_env
@@ -119,6 +123,9 @@ def run_ppl_metaworld(preset: str, out: Path, quiet: bool = False, workers: int 
     write_config(out, {"study": "ppl-metaworld", "preset": preset, **p})
     jobs, cells = [], []
     data = {}
+    # A job's identity is its cell and the training settings only: changing the list of
+    # tasks, kinds or seeds keeps every finished cell's part.
+    training = {k: p[k] for k in TRAINING_KEYS}
     for task in p["tasks"]:
         for kind in p["kinds"]:
             for pairing in p["pairings"]:
@@ -133,7 +140,7 @@ def run_ppl_metaworld(preset: str, out: Path, quiet: bool = False, workers: int 
                         key = f"{task}__{kind}__{pairing}__{method}__s{seed}"
                         jobs.append(Job(key, train_job, dict(task=task, data_dir=str(d),
                                                              pairing=pairing, method=method,
-                                                             seed=seed, p=p)))
+                                                             seed=seed, p=training)))
                         cells.append((task, kind, pairing, method, seed, key))
     res = run_jobs(jobs, out, workers or default_workers(), not quiet, "ppl-metaworld")
     results: dict = {"preset": preset, "seeds": seeds, "datasets": {
