@@ -94,3 +94,66 @@ def test_uint8_observations_are_stored_as_bytes():
     obs = np.full((1, 3, 4), 200, dtype=np.uint8)
     agent.observe(obs, np.array([1]), np.array([1.0]), obs, np.array([False]))
     assert agent.replay.obs[0, 0].max() == 200
+
+
+def test_iqn_learns_nchain_distribution():
+    """IQN on N-Chain (5, 13) learns the same law QR-DQN does (see test_agent's
+    test_qrdqn_learns_nchain): Q*(s2, left) = 8.1 narrow; (s2, right) mean 7.29, wide, and
+    ascending in tau (IQN's tau enters through the cosine embedding, so a learner that
+    ignored or reversed it would fail the spread checks)."""
+    from distalign.envs.nchain import LEFT
+
+    cfg = AgentConfig(algo="iqn", hidden=(64,), lr=1e-3, start_steps=100, eps_decay_steps=500,
+                      iqn_n=16, iqn_n_prime=16, iqn_k=16, n_quantiles=16)
+    # IQN learns the tau-dependence through its embedding and needs a little longer than
+    # QR-DQN: at 3,000 steps the (s2, left) sd was 0.22 / 0.15 (bound 0.3), so 4,000
+    agent, _ = train([cfg] * 2, "nchain", [0, 1], 4000, [dict(right_modes=(5.0, 13.0))] * 2,
+                     progress=False)
+    q2 = agent.quantiles_at(np.array([2, 2]))  # (R, A, N) at the midpoint levels
+    q1 = agent.quantiles_at(np.array([1, 1]))
+    for r in range(2):
+        assert abs(q2[r, LEFT].mean() - 8.1) < 0.3, q2[r].mean(-1)
+        assert abs(q1[r, LEFT].mean() - 9.0) < 0.3, q1[r].mean(-1)
+        assert q2[r, LEFT].std() < 0.3
+        assert q2[r].mean(-1).argmax() == LEFT and q1[r].mean(-1).argmax() == LEFT
+        assert q2[r, 1, -1] - q2[r, 1, 0] > 3.0
+        assert q2[r, LEFT].std() < q2[r, 1].std() / 2
+
+
+def test_iqn_loss_matches_pairwise_definition():
+    """The agent's IQN loss equals Eq. 3 of Dabney et al. written out: levels drawn from the
+    agent's generator in the order pred-target-action (replayed here)."""
+    from gymnasium import spaces
+
+    from distalign.distributional.agent import QuantileAgent
+    from distalign.distributional.losses import quantile_huber_loss_naive
+
+    cfg = AgentConfig(algo="iqn", hidden=(8,), batch_size=4, start_steps=0, iqn_n=5,
+                      iqn_n_prime=3, iqn_k=2, iqn_embedding=4)
+    space = spaces.Box(-1, 1, (3,), dtype=np.float32)
+    agent = QuantileAgent([cfg], space, 2, [0], capacity=16)
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        o, o2 = rng.standard_normal((2, 1, 3)).astype(np.float32)
+        agent.replay.add(torch.as_tensor(o), torch.as_tensor(rng.integers(0, 2, 1)),
+                         torch.as_tensor(rng.standard_normal(1), dtype=torch.float32),
+                         torch.as_tensor(o2), torch.as_tensor([0.0]))
+    state = agent.gen.get_state()
+    obs, act, rew, nxt, term = agent.replay.sample(4, agent.gen)
+    loss = agent._iqn_loss(obs, act, rew, nxt, term)
+    # replay the draws by hand
+    agent.gen.set_state(state)
+    agent.replay.sample(4, agent.gen)
+    with torch.no_grad():
+        tk = torch.rand((1, 4, 2), generator=agent.gen)
+        a_star = agent.target_net(nxt, tk).mean(-1).argmax(-1)
+        tp = torch.rand((1, 4, 3), generator=agent.gen)
+        z = agent.target_net(nxt, tp)[0, torch.arange(4), a_star[0]]  # (B, N')
+        target = rew[0, :, None] + cfg.gamma * z
+    taus = torch.rand((1, 4, 5), generator=agent.gen)
+    pred = agent.net(obs, taus)[0, torch.arange(4), act[0]]  # (B, N)
+    u = target[:, None, :] - pred[:, :, None]
+    huber = torch.where(u.abs() <= 1, 0.5 * u**2, u.abs() - 0.5)
+    by_hand = ((taus[0, :, :, None] - (u < 0).float()).abs() * huber).mean(-1).sum(-1).mean()
+    assert torch.allclose(loss, by_hand, atol=1e-6)
+    assert torch.allclose(quantile_huber_loss_naive(pred, target, taus[0]), by_hand, atol=1e-6)

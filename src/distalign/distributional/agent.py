@@ -27,7 +27,7 @@ from gymnasium import spaces
 from distalign.distributional import criteria as C
 from distalign.distributional.config import PER_RUN_FIELDS, AgentConfig
 from distalign.distributional.losses import midpoint_taus, quantile_huber_loss
-from distalign.distributional.networks import BatchedQuantileMLP
+from distalign.distributional.networks import BatchedQuantileMLP, build_network, torso_for
 from distalign.distributional.replay import RunReplay
 from distalign.errors import UserError, require
 
@@ -54,6 +54,15 @@ def _argsort_last(x: torch.Tensor) -> torch.Tensor:
     return torch.argsort(x, dim=-1)
 
 
+def _auto_torso(obs_shape: tuple[int, ...]) -> str:
+    """Atari frames and MinAtar grids get their papers' conv torsos; any other observation
+    is flattened into the MLP (as before conv torsos existed)."""
+    try:
+        return torso_for(obs_shape)
+    except UserError:
+        return "mlp"
+
+
 DIRICHLET_CHUNK = 256  # PQR perturbation draws made at once (see _next_dirichlet)
 
 
@@ -78,8 +87,17 @@ class QuantileAgent:
         self.obs_dtype = (torch.int64 if self.discrete_obs else torch.uint8
                           if np.dtype(obs_space.dtype) == np.uint8 else torch.float32)
         self.in_dim = in_dim
-        self.net = BatchedQuantileMLP(in_dim, n_actions, base.n_quantiles, base.hidden, seeds,
-                                      self.device)
+        # IQN (Dabney et al. 2018) is the one algorithm with another head: quantile values
+        # at levels drawn per call instead of N fixed midpoints.
+        self.iqn = base.algo == "iqn"
+        torso = base.torso
+        if torso == "auto":
+            torso = "mlp" if self.discrete_obs else _auto_torso(obs_shape)
+        self.torso = torso
+        self.net = build_network(torso, "iqn" if self.iqn else "quantile",
+                                 (in_dim,) if self.discrete_obs else obs_shape, n_actions,
+                                 base.n_quantiles, base.hidden, seeds, self.device,
+                                 base.iqn_embedding)
         self.target_net = copy.deepcopy(self.net).requires_grad_(False)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=base.lr, eps=base.adam_eps,
                                     fused=True)
@@ -95,7 +113,7 @@ class QuantileAgent:
         # Finite observation spaces no larger than a minibatch: evaluate the network once on
         # every state and index into it (exactly the same outputs, far fewer FLOPs).
         self._eye = None
-        if self.discrete_obs and in_dim <= base.batch_size:
+        if self.discrete_obs and in_dim <= base.batch_size and not self.iqn:
             self._eye = torch.eye(in_dim, device=self.device).expand(self.n_runs, -1, -1)
         self._target_cache: list | None = None
         self._dirichlet = torch.empty(0)
@@ -113,10 +131,21 @@ class QuantileAgent:
     def _as_input(self, obs: torch.Tensor) -> torch.Tensor:
         if self.discrete_obs:
             return torch.nn.functional.one_hot(obs, self.in_dim).float()
+        if self.torso != "mlp":
+            return obs  # conv torsos take (R, K, C, H, W) as stored (uint8 frames scaled there)
         return obs.reshape(*obs.shape[:2], -1).float()
 
-    def quantiles(self, net: BatchedQuantileMLP, obs: torch.Tensor) -> torch.Tensor:
-        """Quantile locations (R, K, A, N) at observations ``obs`` (R, K, ...)."""
+    def _levels(self, obs: torch.Tensor, m: int, gen: torch.Generator | None = None):
+        """IQN's levels tau ~ U(0, 1), shape (R, K, m), one set per observation."""
+        taus = torch.rand((*obs.shape[:2], m), generator=self.gen if gen is None else gen)
+        return taus.to(self.device)
+
+    def quantiles(self, net, obs: torch.Tensor, gen: torch.Generator | None = None
+                  ) -> torch.Tensor:
+        """Quantile locations (R, K, A, N) at observations ``obs`` (R, K, ...). For IQN, the
+        values at K = ``iqn_k`` sampled levels (their mean estimates the action value)."""
+        if self.iqn:
+            return net(self._as_input(obs), self._levels(obs, self.cfg.iqn_k, gen))
         return net(self._as_input(obs))
 
     def _rows(self, net: BatchedQuantileMLP, obs: torch.Tensor, actions: torch.Tensor | None,
@@ -238,7 +267,7 @@ class QuantileAgent:
     @torch.no_grad()
     def act_eval(self, obs, epsilon: float | None = None) -> np.ndarray:
         """Evaluation actions: greedy on the mean with epsilon_eval (Table A.1)."""
-        q = self.quantiles(self.net, self.to_tensor(obs))
+        q = self.quantiles(self.net, self.to_tensor(obs), self.eval_gen)
         actions = C.quantile_mean(q).argmax(dim=-1).squeeze(1).cpu()
         eps = self.cfg.eps_eval if epsilon is None else epsilon
         return self._epsilon_mix(actions, eps, self.eval_gen).numpy()
@@ -289,7 +318,9 @@ class QuantileAgent:
         batch = self.replay.sample(self.cfg.batch_size, self.gen)
         fast_tabular = (self._eye is not None and self.device.type == "cpu"
                         and self.cfg.loss_backend in ("auto", "numba"))
-        if fast_tabular:
+        if self.iqn:
+            loss = self._iqn_loss(*batch)
+        elif fast_tabular:
             loss = self._tabular_loss(*batch)
         else:
             obs, actions, rewards, next_obs, terminated = batch
@@ -305,6 +336,27 @@ class QuantileAgent:
         self.updates += 1
         self.last_loss = float(loss.detach())
         return self.last_loss
+
+    def _iqn_loss(self, obs, actions, rewards, next_obs, terminated) -> torch.Tensor:
+        """IQN's loss (Dabney et al. 2018, Eq. 3 with our quantile Huber convention): N
+        predictions at levels tau_i and N' targets r + gamma Z_tau'_j(s', a*) at fresh levels
+        tau'_j, with a* = argmax of the mean over K levels. Like QR-DQN here (App. A.2), the
+        target network picks a* and gives the values: no double Q-learning."""
+        cfg = self.cfg
+        with torch.no_grad():
+            x2 = self._as_input(next_obs)
+            a_star = C.quantile_mean(self.target_net(x2, self._levels(next_obs, cfg.iqn_k))
+                                     ).argmax(dim=-1)  # (R, B)
+            z = self.target_net(x2, self._levels(next_obs, cfg.iqn_n_prime))  # (R, B, A, N')
+            theta = z.gather(2, a_star[..., None, None].expand(-1, -1, 1, z.shape[-1]))
+            not_done = (1.0 - terminated).unsqueeze(-1)
+            target = rewards.unsqueeze(-1) + cfg.gamma * not_done * theta.squeeze(2)
+        taus = self._levels(obs, cfg.iqn_n)
+        q = self.net(self._as_input(obs), taus)  # (R, B, A, N)
+        pred = q.gather(2, actions[..., None, None].expand(-1, -1, 1, q.shape[-1])).squeeze(2)
+        n, n2 = pred.shape[-1], target.shape[-1]
+        return quantile_huber_loss(pred.reshape(-1, n), target.reshape(-1, n2),
+                                   taus.reshape(-1, n), cfg.kappa, cfg.loss_backend)
 
     def _tabular_loss(self, obs, actions, rewards, next_obs, terminated) -> torch.Tensor:
         """The same loss for finite observation spaces, with the work done once per distinct
@@ -334,8 +386,13 @@ class QuantileAgent:
     # -------------------------------------------------------------------------- inspection
     @torch.no_grad()
     def quantiles_at(self, obs) -> np.ndarray:
-        """Online-network quantiles (R, A, N) at one observation per run."""
-        return self.quantiles(self.net, self.to_tensor(obs)).squeeze(1).cpu().numpy()
+        """Online-network quantiles (R, A, N) at one observation per run (IQN: at the N
+        midpoint levels (2i - 1) / 2N, so both heads report the same grid)."""
+        x = self.to_tensor(obs)
+        if self.iqn:
+            taus = self.taus.view(1, 1, -1).expand(x.shape[0], 1, -1)
+            return self.net(self._as_input(x), taus).squeeze(1).cpu().numpy()
+        return self.quantiles(self.net, x).squeeze(1).cpu().numpy()
 
     # ---------------------------------------------------------------------------- checkpoint
     def state_dict(self, include_replay: bool = True) -> dict:
