@@ -44,30 +44,30 @@ STUDY_PRESETS = {
     "lunarlander": {
         # quick: Fig. 3.8's four algorithms, 3 seeds, 60k steps at Table A.1's setting.
         "smoke": {"envs": ["LunarLander-v3"], "algos": ["pqr", "qrdqn"], "seeds": 2,
-                  "steps": 300, "eval_every": 150, "eval_episodes": 1, "preset": "lunarlander",
-                  "agent": _TINY},
+                  "steps": 300, "eval_every": 150, "eval_episodes": 1,
+                  "agent_preset": "lunarlander", "agent": _TINY},
         "quick": {"envs": ["LunarLander-v3"], "algos": ["pqr", "pdltv", "dltv", "qrdqn"],
                   "seeds": 3, "steps": 60_000, "eval_every": 10_000, "eval_episodes": 5,
-                  "preset": "lunarlander", "agent": {}},
+                  "agent_preset": "lunarlander", "agent": {}},
         # The text gives no LunarLander training length; 500k steps is our choice.
         "paper": {"envs": ["LunarLander-v3"], "algos": ["pqr", "pdltv", "dltv", "qrdqn"],
                   "seeds": 3, "steps": 500_000, "eval_every": 10_000, "eval_episodes": 10,
-                  "preset": "lunarlander", "agent": {}},
+                  "agent_preset": "lunarlander", "agent": {}},
     },
     "minatar": {
         # quick: all five games, PQR / QR-DQN / IQN / DLTV, 2 seeds, 20k steps (learning has
         # started, nothing has converged: Young & Tian train 5M frames).
         "smoke": {"envs": ["minatar:breakout"], "algos": ["pqr", "iqn"], "seeds": 1,
-                  "steps": 200, "eval_every": 100, "eval_episodes": 1, "preset": "minatar",
+                  "steps": 200, "eval_every": 100, "eval_episodes": 1, "agent_preset": "minatar",
                   "agent": _TINY},
         "quick": {"envs": [f"minatar:{g}" for g in ("asterix", "breakout", "freeway",
                                                     "seaquest", "space_invaders")],
                   "algos": ["pqr", "qrdqn", "iqn", "dltv"], "seeds": 2, "steps": 20_000,
-                  "eval_every": 5_000, "eval_episodes": 5, "preset": "minatar", "agent": {}},
+                  "eval_every": 5_000, "eval_episodes": 5, "agent_preset": "minatar", "agent": {}},
         "paper": {"envs": [f"minatar:{g}" for g in ("asterix", "breakout", "freeway",
                                                     "seaquest", "space_invaders")],
                   "algos": ["pqr", "qrdqn", "iqn", "dltv"], "seeds": 5, "steps": 5_000_000,
-                  "eval_every": 100_000, "eval_episodes": 10, "preset": "minatar",
+                  "eval_every": 100_000, "eval_episodes": 10, "agent_preset": "minatar",
                   "agent": {}},
     },
     "atari": {
@@ -75,33 +75,33 @@ STUDY_PRESETS = {
         # with learning from step 10k and a target copy every 2k steps so that something
         # happens in that budget (Table A.1: 50k and 10k). A pipeline check, not a result.
         "smoke": {"games": ["Pong"], "algos": ["pqr", "qrdqn"], "seeds": 1, "steps": 120,
-                  "eval_every": 120, "eval_episodes": 1, "preset": "atari",
+                  "eval_every": 120, "eval_episodes": 1, "agent_preset": "atari",
                   "agent": {**_TINY, "torso": "nature", "update_interval": 4},
                   "env_kwargs": {"max_frames": 2_000}},
         "quick": {"games": ["Pong"], "algos": ["pqr", "qrdqn"], "seeds": 1, "steps": 100_000,
-                  "eval_every": 25_000, "eval_episodes": 2, "preset": "atari",
+                  "eval_every": 25_000, "eval_episodes": 2, "agent_preset": "atari",
                   "agent": {"start_steps": 10_000, "target_update_interval": 2_000,
                             "memory_size": 100_000, "eps_decay_steps": 50_000}},
         "paper": {"games": "all", "algos": ["pqr", "qrdqn", "iqn"], "seeds": 3,
                   "steps": 12_500_000, "eval_every": 250_000, "eval_episodes": 10,
-                  "preset": "atari", "agent": {}},
+                  "agent_preset": "atari", "agent": {}},
     },
     "pong-schedules": {
         # Fig. 3.11: PQR's schedule of Delta_t on Pong (no-ops, v4 in the text).
         "smoke": {"games": ["Pong"], "algos": ["pqr", "pqr-fixed"], "seeds": 1, "steps": 120,
-                  "eval_every": 120, "eval_episodes": 1, "preset": "atari",
+                  "eval_every": 120, "eval_episodes": 1, "agent_preset": "atari",
                   "agent": {**_TINY, "torso": "nature", "update_interval": 4},
                   "env_kwargs": {"max_frames": 2_000}, "protocol": "noops"},
         "quick": {"games": ["Pong"], "algos": ["pqr", "pqr-fixed", "pqr-opt", "pqr-sqrtlog",
                                                "pqr-sqrtlog-opt"], "seeds": 1,
                   "steps": 100_000, "eval_every": 25_000, "eval_episodes": 2,
-                  "preset": "atari", "protocol": "noops",
+                  "agent_preset": "atari", "protocol": "noops",
                   "agent": {"start_steps": 10_000, "target_update_interval": 2_000,
                             "memory_size": 100_000, "eps_decay_steps": 50_000}},
         "paper": {"games": ["Pong"], "algos": ["pqr", "pqr-fixed", "pqr-opt", "pqr-sqrtlog",
                                                "pqr-sqrtlog-opt"], "seeds": 3,
                   "steps": 2_500_000, "eval_every": 50_000, "eval_episodes": 10,
-                  "preset": "atari", "protocol": "noops", "agent": {}},
+                  "agent_preset": "atari", "protocol": "noops", "agent": {}},
     },
 }
 
@@ -135,12 +135,12 @@ def train_cell(env_id: str, algo: str, preset: str, agent: dict, seeds: list[int
 def _cells(study: str, p: dict) -> list[str]:
     if study in ("lunarlander", "minatar"):
         return list(p["envs"])
-    from distalign.envs.atari import GAMES_55, PROTOCOLS
+    from distalign.envs.atari import GAMES_55, PROTOCOLS, canonical_game
 
     protocol = p["protocol"]
     require(protocol in PROTOCOLS, f"unknown Atari protocol {protocol!r}; choose from "
             f"{', '.join(PROTOCOLS)}")
-    games = GAMES_55 if p["games"] == "all" else p["games"]
+    games = GAMES_55 if p["games"] == "all" else [canonical_game(g) for g in p["games"]]
     return [f"atari:{g}:{protocol}" for g in games]
 
 
@@ -159,7 +159,7 @@ def run_deep(study: str, preset: str, out: Path, quiet: bool = False, workers: i
         for algo in p["algos"]:
             key = f"{env_id.replace(':', '_')}__{algo}"
             jobs.append(Job(key, train_cell, dict(
-                env_id=env_id, algo=algo, preset=p["preset"], agent=p["agent"], seeds=seeds,
+                env_id=env_id, algo=algo, preset=p["agent_preset"], agent=p["agent"], seeds=seeds,
                 steps=int(p["steps"]), eval_every=int(p["eval_every"]),
                 eval_episodes=int(p["eval_episodes"]), env_kwargs=p.get("env_kwargs", {}),
                 checkpoint=str(out / "checkpoints" / f"{key}.pt"),
@@ -239,14 +239,19 @@ def _atari_summary(results: dict, cells: list[str], p: dict, seeds: list[int]) -
                 f"{d[m][0]:.3f} [{d[m][1]:.3f}, {d[m][2]:.3f}]"
                 for m in ("mean", "median", "iqm", "optimality_gap")) + " |")
         text.append("")
-    measured = {LABELS.get(a, a) + " (ours, best)": {
+    measured = {LABELS.get(a, a): {
         c.split(":")[1]: results["cells"][f"{c}/{a}"]["best_mean"] for c in cells}
         for a in p["algos"]}
-    reported = REPORTED.get(p["protocol"])
-    text.append(f"## Raw scores, protocol {p['protocol']} (reported columns: the dissertation's "
-                f"Table {'A.2' if p['protocol'] == 'noops' else 'A.3'}, 50M frames, best)")
+    # only the games that were run: the table compares, it does not restate Table A.2
+    reported = {alg: {g: v for g, v in col.items() if g in games}
+                for alg, col in REPORTED.get(p["protocol"], {}).items()}
+    text.append(f"## Raw scores, protocol {p['protocol']}: reported columns from the "
+                f"dissertation's Table {'A.2' if p['protocol'] == 'noops' else 'A.3'} (50M "
+                f"frames, best); measured columns ours after {4 * int(p['steps']):,} frames "
+                f"({int(p['steps']):,} agent steps)")
     text.append("")
-    text.append(raw_score_table(measured, REFERENCE_SCORES, reported, statistic_label="best"))
+    reference = {g: REFERENCE_SCORES[g] for g in games}
+    text.append(raw_score_table(measured, reference, reported, statistic_label="best"))
     return "\n".join(text) + "\n"
 
 

@@ -1,0 +1,64 @@
+"""The chapter-3 studies at scale, at their smoke presets: outputs, statistics, CLI errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from distalign.cli import main
+from distalign.experiments.deep_pqr import run_atari, run_lunarlander, run_minatar
+
+
+def test_lunarlander_smoke_writes_the_contract(tmp_path):
+    res = run_lunarlander("smoke", tmp_path, quiet=True, workers=1)
+    for name in ("config.json", "results.json", "metrics.csv", "table.md",
+                 "lunarlander_curves.png"):
+        assert (tmp_path / name).exists(), name
+    cell = res["cells"]["LunarLander-v3/pqr"]
+    assert cell["eval_steps"] == [150, 300]
+    # best is the max over evaluations of each seed, then the mean over seeds
+    ev = np.array([[r["eval_return"] for r in rows] for rows in _by_step(tmp_path, "pqr")])
+    assert np.isclose(cell["best_mean"], ev.max(axis=0).mean())
+    assert np.isclose(cell["final_mean"], ev[-1].mean())
+    assert "best" in res["table_md"] and "final" in res["table_md"]
+
+
+def _by_step(out, algo):
+    import csv
+
+    with open(out / "metrics.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["algo"] == algo]
+    steps = sorted({int(r["step"]) for r in rows})
+    return [[{"eval_return": float(r["eval_return"])} for r in rows if int(r["step"]) == s]
+            for s in steps]
+
+
+def test_minatar_smoke_trains_iqn_and_pqr_on_the_conv_torso(tmp_path):
+    res = run_minatar("smoke", tmp_path, quiet=True, workers=1)
+    assert set(res["cells"]) == {"minatar:breakout/pqr", "minatar:breakout/iqn"}
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["preset"] == "smoke" and cfg["cells"] == ["minatar:breakout"]
+
+
+def test_atari_smoke_reports_human_normalised_scores_and_table(tmp_path):
+    res = run_atari("smoke", tmp_path, quiet=True, workers=1, overrides={"games": ["pong"]})
+    best = res["cells"]["atari:Pong:noops/pqr"]["best_mean"]
+    hns = res["human_normalized_best"]["PQR"]["mean"][0]
+    assert np.isclose(hns, (best + 20.7) / (14.6 + 20.7))
+    table = res["table_md"]
+    assert "| Pong" in table and "Breakout" not in table  # only the games that were run
+    assert "21.0" in table  # the reported PQR column of Table A.2
+    assert "IQM" in table and "optimality gap" in table
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["reproduce", "nchain", "--preset", "smoke", "--protocol", "sticky"], "apply to"),
+    (["reproduce", "atari", "--preset", "smoke", "--protocol", "v5"], "protocol"),
+    (["reproduce", "atari", "--preset", "smoke", "--games", "NotAGame"], "NotAGame"),
+])
+def test_reproduce_atari_bad_options(tmp_path, capsys, argv, message):
+    assert main([*argv, "--out", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("distalign: error:") and message in err and len(err.splitlines()) == 1
