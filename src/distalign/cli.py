@@ -125,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "results.json and table.md into --out.")
     t.add_argument("--algo", required=True, help="algorithm: " + ", ".join(ALGORITHMS))
     t.add_argument("--env", required=True,
-                   help="'nchain' or any registered gymnasium id with a discrete action space")
+                   help="nchain, LunarLander-v3, minatar:<game>, atari:<Game>:<noops|sticky> "
+                        "or any registered gymnasium id with a discrete action space")
     t.add_argument("--steps", type=int, required=True, help="agent steps to train")
     t.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     t.add_argument("--out", type=Path, required=True, help="output directory")
@@ -142,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--checkpoint-interval", type=int, default=0,
                    help="save a resumable checkpoint every this many steps (0: never); a "
                         "rerun with the same --out resumes from it")
+    t.add_argument("--no-checkpoint-replay", action="store_true",
+                   help="leave the replay buffer out of checkpoints (Atari's 1M transitions "
+                        "are GBs); a resumed run then says so, starts with an empty buffer "
+                        "and refills start_steps transitions before learning again")
     t.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (default 1: the models are small and extra "
                         "threads mostly spin; raise it for big networks)")
@@ -269,7 +274,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     agent, log = train([cfg], args.env, [args.seed], args.steps, [env_kwargs],
                        eval_interval=args.eval_interval, eval_episodes=args.eval_episodes,
                        progress=not args.quiet, label=f"{args.algo} on {args.env}",
-                       checkpoint=ckpt, checkpoint_interval=args.checkpoint_interval)
+                       checkpoint=ckpt, checkpoint_interval=args.checkpoint_interval,
+                       checkpoint_replay=not args.no_checkpoint_replay)
     wall = time.perf_counter() - t0
     final = log.evals[-1][1][0] if log.evals else float(
         evaluate(agent, args.env, [args.seed + 10_000], [env_kwargs], args.eval_episodes)[0])
@@ -399,7 +405,9 @@ def cmd_list(_: argparse.Namespace) -> int:
     for name, (_, _, text) in STUDIES.items():
         print(f"  {name:19s} {text}; presets: {', '.join(_study(name)[1])}")
     print("train presets (--preset): " + ", ".join(PRESETS))
-    print("environments: nchain, or any gymnasium id with a discrete action space")
+    print("environments: nchain, LunarLander-v3, minatar:<asterix|breakout|freeway|seaquest|"
+          "space_invaders>, atari:<Game>:<noops|sticky> (55 games of Table A.2), or any "
+          "gymnasium id with a discrete action space")
     print("MDPs (distalign lsvi --mdp): riverswim, random, linear, hard-linear")
     return 0
 

@@ -320,3 +320,17 @@ def test_a_stale_config_is_not_a_finished_trial(swept, tmp_path):
     assert not is_finished(copy)
     (copy.out / "config.json").write_text(json.dumps({**cfg, "steps": 301}))
     assert not is_finished(copy)
+
+
+def test_no_checkpoint_replay_flag_reaches_train_but_not_the_id(tmp_path):
+    base = {"algos": ["qrdqn"], "envs": ["nchain"], "seeds": [0], "steps": 10}
+    plain = expand(Grid.from_dict(base), tmp_path)
+    flagged = expand(Grid.from_dict({**base, "train_args": {"no_checkpoint_replay": True}}),
+                     tmp_path)
+    assert "--no-checkpoint-replay" in flagged[0].argv
+    assert "--no-checkpoint-replay" not in plain[0].argv
+    assert flagged[0].id == plain[0].id  # it changes what is saved, not what is computed
+    args = build_parser().parse_args(flagged[0].argv)
+    assert args.no_checkpoint_replay is True
+    with pytest.raises(UserError, match="true or false"):
+        Grid.from_dict({**base, "train_args": {"no_checkpoint_replay": 1}})

@@ -49,10 +49,12 @@ REQUIRED_KEYS = ("algos", "envs", "seeds", "steps")
 # integer train options a grid may set for all trials: name -> smallest allowed value
 TRAIN_INT_ARGS = {"eval_interval": 0, "eval_episodes": 1, "checkpoint_interval": 0,
                   "threads": 1}
-TRAIN_ARG_KEYS = (*TRAIN_INT_ARGS, "env_args")
+# boolean train flags a grid may set: name -> the train option it switches on
+TRAIN_FLAGS = {"no_checkpoint_replay": "--no-checkpoint-replay"}
+TRAIN_ARG_KEYS = (*TRAIN_INT_ARGS, *TRAIN_FLAGS, "env_args")
 # Options that do not change what a trial computes, so they stay out of its id: changing them
 # must resume the same trial directories, not start new ones.
-NOT_IN_ID = ("checkpoint_interval", "threads")
+NOT_IN_ID = ("checkpoint_interval", "threads", "no_checkpoint_replay")
 # AgentConfig fields a grid may not set: the algorithm is the grid's own axis, and the device
 # follows gpus_per_trial (Ray decides which GPU a task sees).
 FORBIDDEN_FIELDS = {"algo": "use 'algos'",
@@ -158,6 +160,10 @@ class Grid:
                                                         for k in value)
                 require(ok, f"train_args.env_args must be an object, got {value!r}")
                 out[key] = json.loads(json.dumps(dict(value)))
+            elif key in TRAIN_FLAGS:
+                require(isinstance(value, bool), f"train_args.{key} must be true or false, "
+                                                 f"got {value!r}")
+                out[key] = value
             else:
                 lo = TRAIN_INT_ARGS[key]
                 require(_is_int(value) and value >= lo,
@@ -322,6 +328,7 @@ def expand(grid: Grid, out: str | Path = ".", device: str | None = None) -> list
                     for k in TRAIN_INT_ARGS:
                         if k in ta:
                             argv += [f"--{k.replace('_', '-')}", str(ta[k])]
+                    argv += [flag for k, flag in TRAIN_FLAGS.items() if ta.get(k)]
                     for k, v in env_args.items():
                         argv += ["--env-arg", f"{k}={json.dumps(v)}"]
                     for n, v in hp.items():
