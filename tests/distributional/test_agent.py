@@ -22,16 +22,6 @@ from distalign.distributional.trainer import train
 from distalign.envs.nchain import END_STATES, LEFT, NEXT_STATE
 from distalign.errors import UserError
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """These nets are tiny: intra-op threads only add contention (10x slower on 2 busy cores)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 TINY = dict(n_quantiles=8, hidden=(16,), batch_size=16, start_steps=20, lr=1e-3,
             eps_decay_steps=100, target_update_interval=10)
 

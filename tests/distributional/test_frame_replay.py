@@ -13,7 +13,7 @@ must agree on every stored slot after every add and on ``sample`` for the same g
 from __future__ import annotations
 
 import io
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 import pytest
@@ -24,14 +24,6 @@ from distalign.errors import UserError
 
 Step = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Tiny tensors: intra-op threads only add contention on a busy 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _stream(n_steps: int, n_runs: int, shape: tuple[int, int, int], seed: int, *,
@@ -97,9 +89,21 @@ def _pair(n_runs: int, capacity: int, shape: tuple[int, int, int], **kw
             RunReplay(n_runs, capacity, shape, False, obs_dtype=torch.uint8))
 
 
+def _assert_invariants(fs: FrameStackReplay) -> None:
+    """What exactness rests on, whatever the frames' content: every live slot's frame ids
+    are still in the ring (the newest F ids) and within the reuse window of its write."""
+    n = fs.size
+    refs = fs.refs[:, :n]
+    newest = torch.tensor(fs.allocated).view(-1, 1, 1)
+    assert bool((refs < newest).all())
+    assert bool((refs >= newest - fs.frames.shape[1]).all())
+    assert bool((refs >= fs.alloc_start[:, :n, None] - fs.window).all())
+
+
 def _assert_same(fs: FrameStackReplay, rr: RunReplay, seed: int = 0, batch: int = 7) -> None:
     """Every stored slot rebuilt exactly, and ``sample`` identical for one generator state."""
     assert (fs.size, fs.pos) == (rr.size, rr.pos)
+    _assert_invariants(fs)
     idx = torch.arange(fs.size).expand(fs.n_runs, -1)
     obs, actions, rewards, next_obs, terminated = fs.gather(idx)
     n = fs.size
@@ -113,7 +117,7 @@ def _assert_same(fs: FrameStackReplay, rr: RunReplay, seed: int = 0, batch: int 
     assert torch.equal(g1.get_state(), g2.get_state())
 
 
-def _feed(bufs, steps) -> None:
+def _feed(bufs: tuple[FrameStackReplay | RunReplay, ...], steps: Iterable[Step]) -> None:
     for step in steps:
         for b in bufs:
             b.add(*step)
@@ -168,33 +172,62 @@ def test_static_screen_stores_one_frame():
     assert fs.allocated == [1, 1]
 
 
+def _keep_stream(n_steps: int, shape: tuple[int, int, int], seed: int, *,
+                 break_prob: float = 0.0) -> Iterator[Step]:
+    """One frame, ``keep``, held in stack position 0 forever while positions 1.. shift by one
+    new frame a step (not a frame stack, but allowed): ``keep`` stays in use for ever longer
+    while every step stores a frame. With ``break_prob``, a step's next_obs is unrelated
+    (2S new frames) and the chain restarts."""
+    s, h, w = shape
+    rng = np.random.default_rng(seed)
+    keep = rng.integers(0, 256, (1, h, w), np.uint8)
+
+    def fresh(n: int) -> np.ndarray:
+        return rng.integers(0, 256, (n, h, w), np.uint8)
+
+    obs = np.concatenate([keep, fresh(s - 1)])
+    zero = (torch.zeros(1, dtype=torch.int64), torch.zeros(1), torch.zeros(1))
+    for _ in range(n_steps):
+        if rng.random() < break_prob:
+            nxt = fresh(s)
+        else:
+            nxt = np.concatenate([keep, obs[2:], fresh(1)]) if s > 1 else keep.copy()
+        yield (torch.from_numpy(obs[None]), zero[0], zero[1], torch.from_numpy(nxt[None]),
+               zero[2])
+        obs = nxt if nxt[0].tobytes() == keep.tobytes() else np.concatenate([keep, nxt[1:]])
+
+
 def test_long_lived_frame_is_stored_again_not_overwritten():
-    """A frame kept in stack position 0 forever while the others change (3 new frames a
-    step): reuse is bounded by the window, so it is re-stored now and then and the ring stays
-    at the size 3 frames per transition need; referencing its first copy forever would need
-    a ring as long as the whole stream."""
-    shape, capacity = (4, 2, 6), 12
+    """Reuse is bounded by the window: ``keep`` is stored again once it is ``window`` frames
+    old, so the ring stays at its size; referencing its first copy forever would need a ring
+    as long as the whole stream."""
+    shape, capacity, n_steps = (4, 2, 6), 12, 300
     fs, rr = _pair(1, capacity, shape)
-    rng = np.random.default_rng(3)
-    keep = rng.integers(0, 256, shape[1:], np.uint8)
+    n_frames = fs.frames.shape[1]
+    for t, step in enumerate(_keep_stream(n_steps, shape, 3)):
+        fs.add(*step)
+        rr.add(*step)
+        _assert_same(fs, rr, seed=t)
+    assert fs.frames.shape[1] == n_frames
+    # The first obs stores its 4 frames, then each next_obs 1 new frame; on top, `keep`
+    # about every window steps (a re-store itself advances the count by one more).
+    restored = fs.allocated[0] - (shape[0] + n_steps)
+    assert n_steps // (fs.window + 1) <= restored <= n_steps // (fs.window - 1)
 
-    def stack() -> torch.Tensor:
-        rest = rng.integers(0, 256, (shape[0] - 1, *shape[1:]), np.uint8)
-        return torch.from_numpy(np.concatenate([keep[None], rest])[None])
 
-    obs = stack()
-    for _ in range(300):
-        nxt = stack()
-        fs.add(obs, torch.zeros(1, dtype=torch.int64), torch.zeros(1), nxt, torch.zeros(1))
-        rr.add(obs, torch.zeros(1, dtype=torch.int64), torch.zeros(1), nxt, torch.zeros(1))
-        _assert_same(fs, rr)
-        obs = nxt
-    assert fs.frames.shape[1] <= 1.25 * (3 * capacity + fs.window + 2 * shape[0])
-    # The first obs stores its 4 frames, then each next_obs its 3 new ones (obs reuses the
-    # previous next_obs); on top, `keep` is stored again once it is a window (16 frames,
-    # about 6 steps) old.
-    fresh = shape[0] + 300 * (shape[0] - 1)
-    assert fresh + 300 // 7 <= fs.allocated[0] <= fresh + 300 // 5
+@pytest.mark.parametrize("seed", range(3))
+def test_tight_ring_never_loses_a_live_frame(seed):
+    """The ring grown to exactly what is needed (growth 1), on streams that keep a frame in
+    use up to the window's edge, with bursts of 2S new frames: the safety bounds are met with
+    no slack, so an off-by-one in them shows here."""
+    shape, capacity = (4, 2, 4), 9
+    fs, rr = _pair(1, capacity, shape, frame_reserve=0.01)
+    fs.growth = 1.0
+    for t, step in enumerate(_keep_stream(400, shape, seed, break_prob=0.1 * seed)):
+        fs.add(*step)
+        rr.add(*step)
+        _assert_same(fs, rr, seed=t)
+    assert fs.frames.shape[1] <= 2 * shape[0] * capacity + fs.window
 
 
 def test_unrelated_stacks_grow_the_ring_exactly():

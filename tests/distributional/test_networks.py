@@ -29,16 +29,6 @@ from distalign.distributional.networks import (
 )
 from distalign.errors import UserError
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Small nets and a busy 2-core machine: intra-op threads only add contention."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 A, N, M, K = 3, 5, 4, 2
 HIDDEN = (16, 8)
 SHAPES = {"mlp": (7,), "nature": (4, 84, 84), "minatar": (6, 10, 10)}

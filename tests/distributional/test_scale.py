@@ -16,13 +16,6 @@ TINY = dict(n_quantiles=8, hidden=(16,), batch_size=8, start_steps=20, lr=1e-3,
             eps_decay_steps=100, target_update_interval=10)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def test_lunarlander_v2_points_to_v3():
     with pytest.raises(UserError, match="LunarLander-v3"):
@@ -157,3 +150,26 @@ def test_iqn_loss_matches_pairwise_definition():
     by_hand = ((taus[0, :, :, None] - (u < 0).float()).abs() * huber).mean(-1).sum(-1).mean()
     assert torch.allclose(loss, by_hand, atol=1e-6)
     assert torch.allclose(quantile_huber_loss_naive(pred, target, taus[0]), by_hand, atol=1e-6)
+
+
+def test_atari_frames_use_the_deduplicated_replay():
+    """A Nature-CNN learner on uint8 frame stacks stores each frame about once."""
+    from gymnasium import spaces
+
+    from distalign.distributional.agent import QuantileAgent
+    from distalign.distributional.replay import FrameStackReplay
+
+    space = spaces.Box(0, 255, (4, 84, 84), dtype=np.uint8)
+    agent = QuantileAgent([AgentConfig(**{**TINY, "torso": "auto"})], space, 3, [0],
+                          capacity=64)
+    assert agent.torso == "nature" and isinstance(agent.replay, FrameStackReplay)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (70, 84, 84), dtype=np.uint8)
+    for t in range(60):
+        obs, nxt = frames[t:t + 4][None], frames[t + 1:t + 5][None]
+        agent.observe(obs, np.array([t % 3]), np.array([0.0]), nxt, np.array([False]))
+    o, a, _, o2, _ = agent.replay.sample(8, torch.Generator().manual_seed(0))
+    for k in range(8):
+        t = int(np.flatnonzero((frames[:60, None] == o[0, k, :1].numpy()).all((-1, -2, -3)))[0])
+        assert np.array_equal(o2[0, k].numpy(), frames[t + 1:t + 5]) and a[0, k] == t % 3
+    assert agent.replay.nbytes() < 4 * 60 * 84 * 84

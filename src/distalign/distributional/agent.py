@@ -28,7 +28,7 @@ from distalign.distributional import criteria as C
 from distalign.distributional.config import PER_RUN_FIELDS, AgentConfig
 from distalign.distributional.losses import midpoint_taus, quantile_huber_loss
 from distalign.distributional.networks import BatchedQuantileMLP, build_network, torso_for
-from distalign.distributional.replay import RunReplay
+from distalign.distributional.replay import FrameStackReplay, RunReplay
 from distalign.errors import UserError, require
 
 
@@ -108,8 +108,14 @@ class QuantileAgent:
         self.gen = torch.Generator().manual_seed(int(mix))
         # Evaluation draws from its own stream, so evaluating never changes training.
         self.eval_gen = torch.Generator().manual_seed(int(mix) + 1)
-        self.replay = RunReplay(self.n_runs, max(1, min(base.memory_size, capacity)), obs_shape,
-                                self.discrete_obs, self.device, self.obs_dtype)
+        cap = max(1, min(base.memory_size, capacity))
+        if self.torso == "nature" and self.obs_dtype == torch.uint8 and len(obs_shape) == 3:
+            # Atari frame stacks share 3 of 4 frames with their neighbours: storing each frame
+            # once takes ~7.9 kB per transition instead of 56 kB (exactly the same samples)
+            self.replay = FrameStackReplay(self.n_runs, cap, obs_shape, self.device)
+        else:
+            self.replay = RunReplay(self.n_runs, cap, obs_shape, self.discrete_obs, self.device,
+                                    self.obs_dtype)
         # Finite observation spaces no larger than a minibatch: evaluate the network once on
         # every state and index into it (exactly the same outputs, far fewer FLOPs).
         self._eye = None

@@ -118,6 +118,8 @@ class FrameStackReplay:
     """
 
     obs_dtype = torch.uint8
+    #: Factor by which the frame ring grows when it must (at least to what is needed).
+    growth = 1.25
 
     def __init__(self, n_runs: int, capacity: int, obs_shape: tuple[int, ...],
                  device: torch.device | str = "cpu", *, frame_reserve: float = 1.1):
@@ -190,7 +192,8 @@ class FrameStackReplay:
         return flat
 
     # ---------------------------------------------------------------------------- add
-    def add(self, obs, actions, rewards, next_obs, terminated) -> None:
+    def add(self, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor,
+            next_obs: torch.Tensor, terminated: torch.Tensor) -> None:
         """Add one transition per run (shapes as RunReplay's; stacks are cast to uint8 by
         the same assignment RunReplay uses). ``terminated`` excludes truncation."""
         r_n, s = self.n_runs, self.stack
@@ -210,21 +213,9 @@ class FrameStackReplay:
 
         p = self.pos
         start = list(self.allocated)
-        # The oldest slot that survives this add bounds the frame ids still in use.
-        if self.size < self.capacity:
-            oldest = 0 if self.size > 0 else None
-        else:
-            oldest = (p + 1) % self.capacity if self.capacity > 1 else None
-        first = (self.alloc_start[:, oldest].tolist() if oldest is not None else start)
-        need = max(a + 2 * s - max(0, f - self.window) for a, f in zip(start, first,
-                                                                         strict=True))
-        if need > self.frames.shape[1]:
-            self._grow(max(need, math.ceil(self.frames.shape[1] * 1.25)))
-        n_frames = self.frames.shape[1]
-
         cands = self._cands[has_prev]
         rows: list[int] = []
-        cells: list[int] = []
+        new_ids: list[int] = []
         sources: list[int] = []
         all_ids: list[list[int]] = []
         for r in range(r_n):
@@ -243,15 +234,28 @@ class FrameStackReplay:
                     best = nxt
                     nxt += 1
                     rows.append(r)
-                    cells.append(best % n_frames)
+                    new_ids.append(best)
                     sources.append(k)
                 ids.append(best)
             all_ids.append(ids)
             self.allocated[r] = nxt
+
+        # The oldest slot that survives this add bounds the ids still in use from below (its
+        # frames, and every later slot's, are >= its alloc_start - window); the ring must
+        # hold everything from there to the newest id.
+        if self.size < self.capacity:
+            oldest = 0 if self.size > 0 else None
+        else:
+            oldest = (p + 1) % self.capacity if self.capacity > 1 else None
+        first = self.alloc_start[:, oldest].tolist() if oldest is not None else start
+        need = max(end - max(0, f - self.window)
+                   for end, f in zip(self.allocated, first, strict=True))
+        if need > self.frames.shape[1]:
+            self._grow(max(need, math.ceil(self.frames.shape[1] * self.growth)), counts=start)
         if rows:
             rt = torch.tensor(rows, device=self.device)
-            self.frames[rt, torch.tensor(cells, device=self.device)] = cur[
-                rt, torch.tensor(sources, device=self.device)]
+            cells = torch.tensor(new_ids, device=self.device) % self.frames.shape[1]
+            self.frames[rt, cells] = cur[rt, torch.tensor(sources, device=self.device)]
         self.refs[:, p] = torch.tensor(all_ids, device=self.device)
         self.alloc_start[:, p] = torch.tensor(start)
         self.actions[:, p] = actions
@@ -261,28 +265,33 @@ class FrameStackReplay:
         self.pos = (p + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def _grow(self, n_frames: int, old: torch.Tensor | None = None) -> None:
-        """Re-ring ``old`` (default: the current ring) into ``n_frames`` frames. The ring
-        holds each run's newest ``F_old`` ids, so those are exactly the ones copied."""
+    def _grow(self, n_frames: int, old: torch.Tensor | None = None,
+              counts: list[int] | None = None) -> None:
+        """Re-ring ``old`` (default: the current ring) into ``n_frames`` frames. A ring that
+        has stored ``counts[r]`` frames (default: ``allocated``) holds ids
+        ``counts[r] - F_old .. counts[r] - 1``, so those are exactly the ones copied."""
         old = self.frames if old is None else old
+        counts = self.allocated if counts is None else counts
         f_old = old.shape[1]
         new = torch.zeros((self.n_runs, n_frames, *self.obs_shape[1:]), dtype=torch.uint8,
                           device=self.device)
-        for r, a in enumerate(self.allocated):
-            ids = torch.arange(max(0, a - f_old), a, device=self.device)
-            new[r, ids % n_frames] = old[r, ids % f_old].to(self.device)
+        for r, a in enumerate(counts):
+            ids = torch.arange(max(0, a - f_old), a)  # `old` may be a checkpoint on the CPU
+            new[r, (ids % n_frames).to(self.device)] = old[r, (ids % f_old).to(old.device)].to(
+                self.device)
         self.frames = new
 
     # ------------------------------------------------------------------------- sample
-    def sample(self, batch_size: int, generator: torch.Generator):
+    def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
         """Uniform indices per run, drawn exactly as RunReplay draws them: returns
         (obs, actions, rewards, next_obs, terminated) shaped (R, B, ...)."""
         idx = torch.randint(0, self.size, (self.n_runs, batch_size), generator=generator)
         return self.gather(idx)
 
-    def gather(self, idx: torch.Tensor):
+    def gather(self, idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The transitions at slots ``idx`` (R, B), as ``sample`` returns them: one gather
-        of frame ids, then one row gather of frames per stack."""
+        of frame ids, then one row gather of frames per stack (the cost is reading 2 R B S
+        scattered frames; two selects came out a little faster on CPU than one of both)."""
         idx = idx.to(self.device)
         r_n, b = idx.shape
         s, h, w = self.obs_shape

@@ -124,6 +124,9 @@ def train_cell(env_id: str, algo: str, preset: str, agent: dict, seeds: list[int
                    eval_interval=eval_every, eval_episodes=eval_episodes, progress=False,
                    checkpoint=Path(checkpoint), checkpoint_interval=checkpoint_every,
                    checkpoint_replay=checkpoint_replay)
+    # the finished cell becomes a part file; its checkpoint (replay included: ~80 MB for a
+    # MinAtar cell) is no longer needed
+    Path(checkpoint).unlink(missing_ok=True)
     evals = np.array([v for _, v in log.evals], dtype=np.float64).reshape(-1, len(seeds))
     ends = [np.array(e, dtype=np.float64).reshape(-1, 2) for e in log.episodes]
     return {"eval_steps": np.array([s for s, _ in log.evals], dtype=np.int64),
