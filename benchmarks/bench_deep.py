@@ -157,24 +157,32 @@ def _spawn(spec: dict) -> dict:
 
 # ------------------------------------------------------------------------------ sections
 def bench_learners(rep: Report, section: str, env_id: str, preset: str, steps: int,
-                   start: int) -> None:
+                   start: int, repeats: int) -> None:
     rep.note(section, f"{env_id}, preset {preset!r} with start_steps={start}, {steps:,} steps "
              "(one update per step after the start), replay = steps, 1 torch thread, cpu; sb3 "
-             "QRDQN with the same network, quantiles, batch, lr, Adam eps, target interval")
+             "QRDQN with the same network, quantiles, batch, lr, Adam eps, target interval; "
+             f"distalign QR-DQN and PQR alternate {repeats}x (median), sb3 runs once")
     speed = {}
-    for kind, algo in (("distalign", "qrdqn"), ("distalign", "pqr"), ("sb3", "qrdqn")):
-        spec = {"kind": kind, "algo": algo, "env_id": env_id, "preset": preset, "steps": steps,
-                "start": start, "seed": 0}
-        if kind == "sb3":
-            try:
-                import sb3_contrib  # noqa: F401
-            except ImportError:
-                rep.note(section, "sb3-contrib not installed (pip install 'distalign[bench]'): "
-                         "sb3 skipped")
-                continue
-        r = _spawn(spec)
-        speed[f"{kind}-{algo}"] = r["steps_per_s"]
-        rep.add(section, f"{kind} {algo} steps/s", r["steps_per_s"], "steps/s", **r)
+    runs: dict[str, list[dict]] = {"distalign-qrdqn": [], "distalign-pqr": []}
+    for _ in range(repeats):
+        for algo in ("qrdqn", "pqr"):
+            runs[f"distalign-{algo}"].append(_spawn(
+                {"kind": "distalign", "algo": algo, "env_id": env_id, "preset": preset,
+                 "steps": steps, "start": start, "seed": 0}))
+    for name, rs in runs.items():
+        speed[name] = float(np.median([r["steps_per_s"] for r in rs]))
+        rep.add(section, f"{name.replace('-', ' ')} steps/s", speed[name], "steps/s",
+                all_steps_per_s=[r["steps_per_s"] for r in rs])
+    try:
+        import sb3_contrib  # noqa: F401
+
+        r = _spawn({"kind": "sb3", "algo": "qrdqn", "env_id": env_id, "preset": preset,
+                    "steps": steps, "start": start, "seed": 0})
+        speed["sb3-qrdqn"] = r["steps_per_s"]
+        rep.add(section, "sb3 qrdqn steps/s", r["steps_per_s"], "steps/s", **r)
+    except ImportError:
+        rep.note(section, "sb3-contrib not installed (pip install 'distalign[bench]'): sb3 "
+                 "skipped")
     if "sb3-qrdqn" in speed:
         for name in ("distalign-qrdqn", "distalign-pqr"):
             ratio = speed[name] / speed["sb3-qrdqn"]
@@ -202,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", action="append", choices=SECTIONS)
     ap.add_argument("--steps", type=int, default=6000, help="agent steps per timed run")
     ap.add_argument("--start", type=int, default=1000, help="random steps before learning")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="alternating distalign QR-DQN / PQR runs per section (median)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -214,9 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     print("machine: " + ", ".join(f"{k}={v}" for k, v in info.items()))
     runners = {
         "lunar": lambda: bench_learners(rep, "lunar", "LunarLander-v3", "lunarlander",
-                                        args.steps, args.start),
+                                        args.steps, args.start, args.repeats),
         "minatar": lambda: bench_learners(rep, "minatar", "minatar:breakout", "minatar",
-                                          args.steps, args.start),
+                                          args.steps, args.start, args.repeats),
         "atari": lambda: bench_atari(rep, max(500, args.steps // 3), args.start),
     }
     for name in [s for s in SECTIONS if args.only is None or s in args.only]:
