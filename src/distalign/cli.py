@@ -131,8 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     t.add_argument("--out", type=Path, required=True, help="output directory")
     t.add_argument("--preset", default=None, choices=sorted(PRESETS),
-                   help="hyperparameter preset (Table A.1 column); default: nchain for the "
-                        "N-Chain, none (the N-Chain column) otherwise")
+                   help="hyperparameter preset (Table A.1 column); default: the "
+                        "environment's (atari for atari:, minatar for minatar:, lunarlander "
+                        "for LunarLander-v3), the N-Chain column otherwise")
     t.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="environment keyword argument, VALUE parsed as JSON "
                         "(e.g. right_modes=[8,10]); repeatable")
@@ -240,7 +241,7 @@ def _parse_env_args(items: list[str], flag: str = "--env-arg") -> dict:
 def cmd_train(args: argparse.Namespace) -> int:
     from distalign.distributional.config import PRESETS, AgentConfig
     from distalign.distributional.trainer import evaluate, train
-    from distalign.envs.make import NCHAIN_NAMES
+    from distalign.envs.make import NCHAIN_NAMES, default_preset
     from distalign.io import read_json, write_config, write_csv, write_json
 
     require(args.steps >= 1, f"--steps must be >= 1, got {args.steps}")
@@ -251,7 +252,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     require(args.eval_episodes >= 1, "--eval-episodes must be >= 1")
     require(args.eval_interval >= 0 and args.checkpoint_interval >= 0,
             "--eval-interval and --checkpoint-interval must be >= 0")
-    preset = args.preset or "nchain"
+    preset = args.preset or default_preset(args.env)
     values = dict(PRESETS[preset])
     for key, value in vars(args).items():
         if key.startswith("cfg_") and value is not None:

@@ -173,3 +173,13 @@ def test_atari_frames_use_the_deduplicated_replay():
         t = int(np.flatnonzero((frames[:60, None] == o[0, k, :1].numpy()).all((-1, -2, -3)))[0])
         assert np.array_equal(o2[0, k].numpy(), frames[t + 1:t + 5]) and a[0, k] == t % 3
     assert agent.replay.nbytes() < 4 * 60 * 84 * 84
+
+
+@pytest.mark.parametrize("env, preset", [("atari:Pong:noops", "atari"),
+                                         ("minatar:breakout", "minatar"),
+                                         ("LunarLander-v3", "lunarlander"),
+                                         ("nchain", "nchain"), ("CartPole-v1", "nchain")])
+def test_default_preset_follows_the_environment(env, preset):
+    from distalign.envs.make import default_preset
+
+    assert default_preset(env) == preset

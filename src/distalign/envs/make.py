@@ -50,6 +50,18 @@ def describe(env_id: str) -> str:
     return f"gymnasium {env_id}"
 
 
+def default_preset(env_id: str) -> str:
+    """The hyperparameter preset (``distributional.config.PRESETS``) an environment calls
+    for when the user names none: its Table A.1 column, or ours for MinAtar."""
+    if env_id.startswith("atari:"):
+        return "atari"
+    if env_id.startswith("minatar:"):
+        return "minatar"
+    if env_id in LUNAR_NAMES:
+        return "lunarlander"
+    return "nchain"
+
+
 def make_run_envs(env_id: str, seeds: Sequence[int], env_kwargs: Sequence[dict] | None = None,
                   mode: str = "train") -> gym.vector.VectorEnv:
     """R sub-environments, sub-env r configured by ``env_kwargs[r]`` and seeded by ``seeds[r]``."""

@@ -282,8 +282,9 @@ class Trial:
         it: the preset, then the hyperparameters), used to tell a finished trial of *this*
         grid from a stale directory."""
         from distalign.distributional.config import PRESETS, AgentConfig
+        from distalign.envs.make import default_preset
 
-        preset = self.preset or "nchain"  # train's default preset
+        preset = self.preset or default_preset(self.env)  # train's default preset
         agent = AgentConfig(algo=self.algo, **{**PRESETS[preset], **self.hyperparameters})
         return json.loads(json.dumps({
             "command": "train", "algo": self.algo, "env": self.env, "steps": self.steps,
