@@ -202,7 +202,8 @@ def bench_atari(rep: Report, steps: int, start: int) -> None:
         rep.add("atari", f"Pong QR-DQN env+learner ({dev})", 4 * r["steps_per_s"], "frames/s",
                 **r)
     rep.note("atari", f"atari preset (Nature CNN, N=200, batch 32, update every 4 steps) with "
-             f"start_steps={start}, {steps:,} agent steps; frames = 4 x agent steps")
+             f"start_steps={start}, {steps:,} agent steps ({(steps - start) // 4:,} updates); "
+             "frames = 4 x agent steps; the env-alone figure uses 2x the agent steps")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -227,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                                         args.steps, args.start, args.repeats),
         "minatar": lambda: bench_learners(rep, "minatar", "minatar:breakout", "minatar",
                                           args.steps, args.start, args.repeats),
-        "atari": lambda: bench_atari(rep, max(500, args.steps // 3), args.start),
+        "atari": lambda: bench_atari(rep, args.start + max(500, args.steps // 3), args.start),
     }
     for name in [s for s in SECTIONS if args.only is None or s in args.only]:
         rep.header(name)
