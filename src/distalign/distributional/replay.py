@@ -73,12 +73,7 @@ class RunReplay:
         """Restore, possibly into a larger buffer (a resumed run asked for more steps): the
         saved transitions go to the same slots, which is exact while the saved buffer had not
         wrapped around."""
-        old_cap = sd["actions"].shape[1]
-        pos, size = int(sd["pos"]), int(sd["size"])
-        require(old_cap <= self.capacity, f"checkpoint replay holds {old_cap} slots, more than "
-                f"this run's capacity {self.capacity}")
-        require(old_cap == self.capacity or size < old_cap or pos == 0,
-                "cannot grow a replay buffer that has wrapped around; resume with the same steps")
+        old_cap, pos, size = _resume_layout(sd, self.capacity)
         for k in ("obs", "next_obs", "actions", "rewards", "terminated"):
             getattr(self, k)[:, :old_cap].copy_(sd[k])
         self.size = size
@@ -325,12 +320,7 @@ class FrameStackReplay:
         transitions go to the same slots, which is exact while the saved buffer had not
         wrapped around. The previous add is rebuilt from the last slot, so frames keep being
         shared across the resume."""
-        old_cap = sd["actions"].shape[1]
-        pos, size = int(sd["pos"]), int(sd["size"])
-        require(old_cap <= self.capacity, f"checkpoint replay holds {old_cap} slots, more than "
-                f"this run's capacity {self.capacity}")
-        require(old_cap == self.capacity or size < old_cap or pos == 0,
-                "cannot grow a replay buffer that has wrapped around; resume with the same steps")
+        old_cap, pos, size = _resume_layout(sd, self.capacity)
         saved = sd["frames"]
         require(tuple(saved.shape[0:1]) + tuple(saved.shape[2:]) == (self.n_runs,
                 *self.obs_shape[1:]) and sd["refs"].shape[2] == 2 * self.stack,
@@ -350,3 +340,16 @@ class FrameStackReplay:
             obs, _, _, next_obs, _ = self.gather(last)
             self._prev = torch.cat([obs[:, 0], next_obs[:, 0]], 1)
             self._prev_ids = self.refs[:, int(last[0, 0])].tolist()
+
+
+def _resume_layout(sd: dict, capacity: int) -> tuple[int, int, int]:
+    """(saved capacity, pos, size) of a saved replay, checked against ``capacity``: a buffer
+    can be restored into a larger one only while it had not wrapped around (its transitions
+    then keep their slots)."""
+    old_cap = sd["actions"].shape[1]
+    pos, size = int(sd["pos"]), int(sd["size"])
+    require(old_cap <= capacity, f"checkpoint replay holds {old_cap} slots, more than "
+            f"this run's capacity {capacity}")
+    require(old_cap == capacity or size < old_cap or pos == 0,
+            "cannot grow a replay buffer that has wrapped around; resume with the same steps")
+    return old_cap, pos, size
