@@ -144,17 +144,23 @@ def train_offline(segments: SegmentSet, pairs: DensePairs | PreferenceSet, cfg: 
         lab_mean = torch.from_numpy(np.array(segments.label_mean, dtype=np.float32))
         lab_log_std = torch.from_numpy(np.array(segments.label_log_std, dtype=np.float32))
 
-    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     step = 0
-    for _ in range(cfg.bc_steps):
-        idx = torch.as_tensor(rng.integers(0, M, size=cfg.batch))
-        loss = L.bc_loss(policy.log_prob(obs[idx], act[idx]))
+
+    def descend(loss: torch.Tensor, opt: torch.optim.Optimizer, sched=None) -> None:
+        nonlocal step
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if sched is not None:
+            sched.step()
         step += 1
         if on_eval is not None and step % cfg.eval_every == 0:
             on_eval(step, policy)
+
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    for _ in range(cfg.bc_steps):
+        idx = torch.as_tensor(rng.integers(0, M, size=cfg.batch))
+        descend(L.bc_loss(policy.log_prob(obs[idx], act[idx])), opt)
 
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)  # reset after BC
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -179,11 +185,5 @@ def train_offline(segments: SegmentSet, pairs: DensePairs | PreferenceSet, cfg: 
             loss = L.preference_loss(L.ppl_logits(lp1, lp2, kl1, kl2, lam=cfg.lam,
                                                   L=cfg.lookahead, alpha=cfg.alpha,
                                                   boundary=cfg.boundary), y)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        step += 1
-        if on_eval is not None and step % cfg.eval_every == 0:
-            on_eval(step, policy)
+        descend(loss, opt, sched)
     return policy

@@ -394,8 +394,8 @@ def ppl_logits(
     cpl = cpl_logits(logp_pos, logp_neg, lam=lam, alpha=alpha)
     if L == 0:
         return cpl
-    reg = contrastive_kl(kl_pos, kl_neg, lam=lam, L=L, boundary=boundary, discount=discount)
-    return alpha * (logp_pos.sum(-1) - lam * logp_neg.sum(-1) + reg)
+    return cpl + alpha * contrastive_kl(kl_pos, kl_neg, lam=lam, L=L, boundary=boundary,
+                                        discount=discount)
 
 
 def regret_logits(
