@@ -193,10 +193,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--calibrate-episodes", type=int, default=20,
                    help="episodes per calibration evaluation (default 20)")
     d.add_argument("--segments-per-episode", type=int, default=4)
-    d.add_argument("--behaviour", default="biased",
-                   help="biased (the expert aims at object/goal positions displaced by b "
-                        "metres, noise 0.3; default) or noisy (expert mean, noise sigma); "
-                        "--sigma-p20/--sigma-p50 then give b or sigma")
+    d.add_argument("--behaviour", default="goal-biased",
+                   help="goal-biased (the expert aims at object/goal positions displaced by "
+                        "up to b metres, a fixed function of the goal, noise 0.3; default), "
+                        "biased (the same with a random per-episode displacement) or noisy "
+                        "(expert mean, noise sigma); --sigma-p20/--sigma-p50 then give b or "
+                        "sigma")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", type=Path, required=True)
     d.add_argument("--workers", type=int, default=None)

@@ -24,7 +24,7 @@ def test_biased_mean_is_the_expert_on_displaced_positions():
     expert = ExpertPolicy("button-press")
     for _ in range(60):  # near the button, where the controller is no longer saturated
         obs, *_ = env.step(expert.mean(obs))
-    pol = BiasedExpert("button-press", 0.3, 0.1)
+    pol = BiasedExpert("button-press", 0.3, 0.1, offset="fixed")
     shifted = obs.copy()
     shifted[4:7] += 0.1 * pol.direction
     shifted[-3:] += 0.1 * pol.direction
@@ -32,16 +32,41 @@ def test_biased_mean_is_the_expert_on_displaced_positions():
     assert not np.allclose(pol.mean(obs), ExpertPolicy("button-press").mean(obs))
     a, mu, log_std = pol.act(obs, np.random.default_rng(0))
     assert np.allclose(mu, pol.mean(obs)) and np.allclose(log_std, np.log(0.3))
-    zero = BiasedExpert("button-press", 0.3, 0.0)
+    zero = BiasedExpert("button-press", 0.3, 0.0)  # goal offset, b = 0
     assert np.allclose(zero.mean(obs), NoisyExpert("button-press", 0.3).mean(obs))
 
 
-def test_a_large_displacement_breaks_the_task_while_the_expert_succeeds():
-    ok = success_rate("button-press", make_behaviour("button-press", "biased", 0.0), 3, 0)
-    bad = success_rate("button-press", make_behaviour("button-press", "biased", 0.3), 3, 0)
+@pytest.mark.parametrize("kind", ["biased", "goal-biased"])
+def test_a_large_displacement_breaks_the_task_while_the_expert_succeeds(kind):
+    ok = success_rate("button-press", make_behaviour("button-press", kind, 0.0), 3, 0)
+    bad = success_rate("button-press", make_behaviour("button-press", kind, 0.3), 3, 0)
     assert ok == 1.0 and bad < ok
     with pytest.raises(UserError, match="behaviour"):
         make_behaviour("button-press", "greedy", 0.1)
+    with pytest.raises(UserError, match="offset"):
+        BiasedExpert("button-press", 0.3, 0.1, offset="sometimes")
+
+
+def test_goal_displacement_is_a_fixed_smooth_function_of_the_observed_goal():
+    """The goal-biased mean is a function of the state alone (what BC can recover): episode
+    draws change nothing, goals redrawn at reset move it, each axis is bounded by b, and it
+    is the sin field of the docstring."""
+    pol = make_behaviour("button-press", "goal-biased", 0.1)
+    env = make_env("button-press", seed=3)
+    goals, offsets = [], []
+    for i in range(6):
+        obs, _ = env.reset()
+        pol.begin_episode(np.random.default_rng(i))
+        d = pol.displacement(obs)
+        assert np.all(np.abs(d) <= 0.1 + 1e-12)
+        assert np.allclose(d, 0.1 * np.sin(pol.field_w @ obs[-3:] + pol.field_c))
+        first = pol.mean(obs)
+        pol.begin_episode(np.random.default_rng(99))
+        assert np.array_equal(first, pol.mean(obs))
+        goals.append(obs[-3:].copy())
+        offsets.append(d)
+    assert len({tuple(np.round(g, 6)) for g in goals}) == 6
+    assert np.ptp(np.array(offsets), axis=0).max() > 0.02
 
 
 def test_per_episode_displacement_is_bounded_and_redrawn():

@@ -365,53 +365,83 @@ class NoisyExpert(ExpertPolicy):
 
 class BiasedExpert(NoisyExpert):
     """``a ~ N(mu*(s~), sigma^2 I)`` where s~ is the observation with the object and goal
-    positions displaced by b u: the expert aims at the wrong place.
+    positions displaced by an offset d: the expert aims at the wrong place.
 
     Zero-mean noise around the expert leaves the expert recoverable by plain behaviour
     cloning (the mean of the data is mu*), which makes a preference benchmark trivial (a pilot
     run: every method reached 100 % on button-press). A bias added to the *action* does not
     help either: the scripted controllers have gain 25 and cancel it. Displacing what the
-    expert sees (obs[4:7], the first object's position, and obs[-3:], the goal) by b metres
-    along a unit direction u (seeded per task) gives a systematically wrong behaviour, like
-    a partly trained policy. The label is still exactly Gaussian: mean mu*(s~), log sigma.
+    expert sees (obs[4:7], the first object's position, and obs[-3:], the goal) gives a
+    systematically wrong behaviour, like a partly trained policy. The label is still exactly
+    Gaussian: mean mu*(s~), log sigma. ``offset`` chooses d:
+
+    * ``"goal"`` (the datasets' default): ``d = b sin(W g + c)`` with g the observed goal
+      (obs[-3:]) and W, c drawn once per task (``length_scale`` 5 cm, about one period over
+      a task's goal range). d is a fixed smooth function of the observation, so the
+      behaviour's mean is a deterministic function of the state, as a partly trained SAC
+      actor's is (App. C.4.4): it fails for some goal placements and not others, success
+      falls smoothly in b, and behaviour cloning recovers the behaviour itself.
+    * ``"episode"``: a uniform direction and magnitude ~ U[0, 2b] drawn per episode. d is
+      hidden from the state, so BC averages conflicting targets; the ``quick`` study on this
+      behaviour had every method, SFT included, at 0 % success (README).
+    * ``"fixed"``: d = b u with one unit direction u per task (success drops at one
+      threshold in b, which makes 20 % and 50 % hard to calibrate apart).
     """
 
-    def __init__(self, task: str, sigma: float, bias: float, per_episode: bool = False
-                 ) -> None:
+    OFFSETS = ("goal", "episode", "fixed")
+
+    def __init__(self, task: str, sigma: float, bias: float, offset: str = "goal",
+                 length_scale: float = 0.05) -> None:
         require(isinstance(bias, int | float | np.floating) and math.isfinite(bias)
                 and bias >= 0, f"bias must be a finite number >= 0, got {bias!r}")
+        require(offset in self.OFFSETS, f"offset must be one of {', '.join(self.OFFSETS)}, "
+                f"got {offset!r}")
+        require(length_scale > 0, f"length_scale must be > 0, got {length_scale!r}")
         super().__init__(task, sigma)
-        rng = np.random.default_rng(sorted(TASKS).index(self.task))
-        u = rng.normal(size=3)
+        index = sorted(TASKS).index(self.task)
+        u = np.random.default_rng(index).normal(size=3)
         self.direction = u / np.linalg.norm(u)
+        field = np.random.default_rng([index, 1])
+        self.field_w = field.normal(size=(3, 3)) / float(length_scale)
+        self.field_c = field.uniform(0.0, 2.0 * math.pi, size=3)
         self.bias = float(bias)
-        self.per_episode = per_episode
+        self.offset = offset
         self._offset = self.bias * self.direction
 
     def begin_episode(self, rng: np.random.Generator) -> None:
-        """With ``per_episode``, draw this episode's displacement: a uniform direction and a
-        magnitude ~ U[0, 2b]. Success then falls smoothly in b (an average over
-        displacements) instead of at one threshold, which makes 20 % and 50 % calibrate to
-        distinct b. Within the episode the policy is a fixed Gaussian, so the labels stay
-        exact."""
-        if self.per_episode:
+        """With ``offset="episode"``, draw this episode's displacement. Within the episode the
+        policy is a fixed Gaussian, so the labels stay exact."""
+        if self.offset == "episode":
             u = rng.normal(size=3)
             self._offset = rng.uniform(0.0, 2.0 * self.bias) * u / np.linalg.norm(u)
 
+    def displacement(self, obs: np.ndarray) -> np.ndarray:
+        """The offset d added to the observed object and goal positions at ``obs``."""
+        if self.offset == "goal":
+            goal = np.asarray(obs[-3:], dtype=np.float64)
+            return self.bias * np.sin(self.field_w @ goal + self.field_c)
+        return self._offset
+
     def mean(self, obs: np.ndarray) -> np.ndarray:
         shifted = np.array(obs, dtype=np.float64, copy=True)
-        shifted[4:7] += self._offset
-        shifted[-3:] += self._offset
+        d = self.displacement(shifted)
+        shifted[4:7] += d
+        shifted[-3:] += d
         return super().mean(shifted)
 
 
+BEHAVIOURS = ("goal-biased", "biased", "noisy")
+
+
 def make_behaviour(task: str, kind: str, param: float, sigma: float = 0.3) -> NoisyExpert:
-    """``noisy``: NoisyExpert(sigma = param); ``biased``: BiasedExpert(sigma, bias = param) with
-    a per-episode displacement (see :meth:`BiasedExpert.begin_episode`)."""
-    require(kind in ("noisy", "biased"), f"behaviour must be noisy or biased, got {kind!r}")
+    """``noisy``: NoisyExpert(sigma = param); ``goal-biased``: BiasedExpert(sigma, bias =
+    param) with the goal-dependent displacement; ``biased``: the same with a per-episode
+    random displacement (see :class:`BiasedExpert`)."""
+    require(kind in BEHAVIOURS, f"behaviour must be one of {', '.join(BEHAVIOURS)}, "
+            f"got {kind!r}")
     if kind == "noisy":
         return NoisyExpert(task, param)
-    return BiasedExpert(task, sigma, param, per_episode=True)
+    return BiasedExpert(task, sigma, param, offset="goal" if kind == "goal-biased" else "episode")
 
 
 def gaussian_log_prob(action: np.ndarray, mean: np.ndarray, log_std: np.ndarray) -> np.ndarray:

@@ -2,10 +2,14 @@
 
 What is in a dataset:
 - **Episodes.** 250-step episodes come from scripted experts with exact Gaussian behaviour:
-  ``noisy`` a ~ N(mu*(s), sigma^2 I) or ``biased`` a ~ N(mu*(s~), 0.3^2 I), the expert
-  acting on object and goal positions displaced by a per-episode random offset of magnitude
-  U[0, 2b] (``envs.metaworld.BiasedExpert``;
-  zero-mean noise lets BC recover the expert, so ``biased`` is the meaningful benchmark).
+  ``noisy`` a ~ N(mu*(s), sigma^2 I), or ``goal-biased`` / ``biased`` a ~ N(mu*(s~), 0.3^2 I),
+  the expert acting on object and goal positions displaced by up to b metres: a fixed
+  smooth function of the observed goal (``goal-biased``, the default) or a per-episode
+  random offset of magnitude U[0, 2b] (``biased``) (``envs.metaworld.BiasedExpert``).
+  Zero-mean noise lets BC recover the expert; a per-episode offset hidden from the state
+  makes BC average conflicting targets (0 % success for every method at ``quick``). The
+  goal-dependent offset gives a behaviour whose mean is a function of the state and fails
+  for some goal placements, like the dissertation's partly trained SAC checkpoints.
   The parameter (sigma or b) is calibrated per task to about 50 % ("p50") and 20 % ("p20")
   success, or given.
 - **Data kinds.** ``homogeneous`` uses p50 alone; ``heterogeneous`` mixes p20 and p50

@@ -133,7 +133,7 @@ def run_ppl_metaworld(preset: str, out: Path, quiet: bool = False, workers: int 
                 data[task, kind, pairing] = generate(
                     task, kind, pairing, int(p["segments"][pairing]), d, seed=0,
                     sigmas=p["sigmas"], segment_length=int(p["segment_length"]),
-                    workers=workers, quiet=quiet, behaviour=p.get("behaviour", "biased"),
+                    workers=workers, quiet=quiet, behaviour=p.get("behaviour", "goal-biased"),
                     calibrate_episodes=int(p["calibrate_episodes"]))
                 for method in METHODS:
                     for seed in seeds:
