@@ -431,6 +431,8 @@ class BiasedExpert(NoisyExpert):
 
 
 BEHAVIOURS = ("goal-biased", "biased", "noisy")
+# calibration search ranges: sigma for noisy, b in metres for the displaced experts
+PARAM_BOUNDS = {"noisy": (0.05, 4.0), "goal-biased": (1e-3, 0.3), "biased": (1e-3, 0.3)}
 
 
 def make_behaviour(task: str, kind: str, param: float, sigma: float = 0.3) -> NoisyExpert:
@@ -521,7 +523,7 @@ class CalibrationPoint(NamedTuple):
 
 
 def calibrate(task: str, targets: Sequence[float] = (0.2, 0.5), episodes: int = 20,
-              seed: int = 0, sigma_bounds: tuple[float, float] = (0.05, 4.0),
+              seed: int = 0, sigma_bounds: tuple[float, float] | None = None,
               iterations: int = 7, tolerance: float | None = None,
               behaviour: str = "noisy", sigma: float = 0.3,
               ) -> dict[float, CalibrationPoint]:
@@ -529,16 +531,17 @@ def calibrate(task: str, targets: Sequence[float] = (0.2, 0.5), episodes: int = 
 
     The dissertation's heterogeneous data mix policies of ~20% and ~50% success (§5.3.1,
     App. C.4.4).  Success falls (roughly monotonically) as the noise grows, so we bisect
-    ``log sigma`` on ``sigma_bounds``, evaluating each candidate with
-    :func:`success_rate` on ``episodes`` episodes and one common ``seed`` (evaluations are
-    cached across targets).  We stop when the rate is within ``tolerance`` (default: one
-    episode's worth, ``1/episodes``, but at least 0.05) or after ``iterations`` halvings, and
-    return the evaluated sigma whose rate was closest to the target.  With few episodes the
-    achieved rate has binomial noise of about ``sqrt(p(1-p)/episodes)``; re-evaluate the chosen
-    sigma with more episodes before relying on it.
+    ``log sigma`` on ``sigma_bounds`` (default ``PARAM_BOUNDS[behaviour]``), evaluating
+    each candidate with :func:`success_rate` on ``episodes`` episodes and one common
+    ``seed`` (evaluations are cached across targets).  We stop when the rate is within
+    ``tolerance`` (default: one episode's worth, ``1/episodes``, but at least 0.05) or after
+    ``iterations`` halvings, and return the evaluated sigma whose rate was closest to the
+    target.  With few episodes the achieved rate has binomial noise of about
+    ``sqrt(p(1-p)/episodes)``; re-evaluate the chosen sigma with more episodes before
+    relying on it.
     """
     name = resolve_task(task)
-    lo, hi = (float(b) for b in sigma_bounds)
+    lo, hi = (float(b) for b in (sigma_bounds or PARAM_BOUNDS.get(behaviour, (0.05, 4.0))))
     require(0 < lo < hi and math.isfinite(hi), f"sigma_bounds must be 0 < low < high, got "
             f"{sigma_bounds!r}")
     require(isinstance(iterations, int) and iterations >= 0, "iterations must be >= 0")
@@ -602,7 +605,8 @@ def calibration_table(tasks: Sequence[str] = tuple(TASKS), episodes: int = 20, s
 
 def format_calibration_table(rows: Sequence[CalibrationRow]) -> str:
     """The table as aligned text."""
-    lines = [f"{'task':<16} {'expert':>6} {'sigma20':>8} {'rate':>5} {'sigma50':>8} {'rate':>5}"]
+    # "param" is sigma for the noisy behaviour and b (metres) for the displaced ones
+    lines = [f"{'task':<16} {'expert':>6} {'param20':>8} {'rate':>5} {'param50':>8} {'rate':>5}"]
     for r in rows:
         lines.append(f"{r.task:<16} {r.expert_success:>6.2f} {r.sigma_20:>8.3f} "
                      f"{r.achieved_20:>5.2f} {r.sigma_50:>8.3f} {r.achieved_50:>5.2f}")

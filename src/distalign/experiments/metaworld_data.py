@@ -159,9 +159,8 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
     out = Path(out)
     names = [n for n, _ in KINDS[kind]]
     if sigmas is None:
-        bounds = (0.05, 4.0) if behaviour == "noisy" else (1e-3, 0.3)  # sigma, or b (metres)
         cal = calibrate(task, targets=(0.2, 0.5), episodes=calibrate_episodes, seed=seed,
-                        behaviour=behaviour, sigma_bounds=bounds)
+                        behaviour=behaviour)
         sigmas = {"p20": float(cal[0.2].sigma), "p50": float(cal[0.5].sigma)}
         calibration = {"p20": float(cal[0.2].success_rate), "p50": float(cal[0.5].success_rate),
                        "episodes": calibrate_episodes}
