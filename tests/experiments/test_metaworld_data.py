@@ -15,7 +15,7 @@ from distalign.experiments.metaworld_data import generate  # noqa: E402
 from distalign.preference.data import DensePairs, Labeler, load_dataset  # noqa: E402
 from distalign.preference.gaussian import GaussianConfig, GaussianPolicy, train_offline  # noqa
 
-SIGMAS = {"p20": 1.76, "p50": 1.43}
+SIGMAS = {"p20": 1.76, "p50": 1.43}  # noise levels of the noisy behaviour
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("mw")
     res = generate("button-press", "heterogeneous", "sparse", 8, out, seed=0, sigmas=SIGMAS,
                    segment_length=16, segments_per_episode=2, episodes_per_part=1, workers=1,
-                   quiet=True)
+                   quiet=True, behaviour="noisy")
     return out, res
 
 
@@ -48,7 +48,7 @@ def test_rerun_resumes_from_parts(tiny):
     stamps = [p.stat().st_mtime_ns for p in parts]
     generate("button-press", "heterogeneous", "sparse", 8, out, seed=0, sigmas=SIGMAS,
              segment_length=16, segments_per_episode=2, episodes_per_part=1, workers=1,
-             quiet=True)
+             quiet=True, behaviour="noisy")
     assert len(parts) == 4 and [p.stat().st_mtime_ns for p in parts] == stamps  # reused
     seg1, pairs1, _ = load_dataset(out / "dataset.npz")
     assert np.array_equal(seg0.obs, seg1.obs) and np.array_equal(pairs0.label, pairs1.label)

@@ -54,7 +54,7 @@ SEGMENT_LENGTH = 64
 
 def generation_part(task: str, seed: int, part: int, episodes: int, kind: str,
                     sigmas: dict[str, float], segment_length: int,
-                    segments_per_episode: int, behaviour: str = "noisy"
+                    segments_per_episode: int, behaviour: str = "goal-biased"
                     ) -> dict[str, np.ndarray]:
     """``episodes`` episodes of one part; returns the segments' arrays and counters."""
     from distalign.envs.metaworld import (
@@ -136,7 +136,7 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
              sigmas: dict[str, float] | None = None, calibrate_episodes: int = 20,
              labels: str = "deterministic", segment_length: int = SEGMENT_LENGTH,
              segments_per_episode: int = 4, episodes_per_part: int = 4,
-             workers: int | None = None, quiet: bool = False, behaviour: str = "noisy"
+             workers: int | None = None, quiet: bool = False, behaviour: str = "goal-biased"
              ) -> dict:
     """Write ``OUT/dataset.npz`` (format of ``preference.data``) and ``OUT/results.json``."""
     from distalign.envs.metaworld import calibrate, resolve_task
