@@ -36,6 +36,8 @@ def main() -> None:
     ap.add_argument("--top", type=float, default=0.25, help="top fraction by oracle score")
     ap.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=1e-4, help="learning rate (quick: 1e-4)")
+    ap.add_argument("--bc-steps", type=int, default=2000, help="BC steps before preferences")
     args = ap.parse_args()
     torch.set_num_threads(1)
     seg, _, meta = load_dataset(args.data / "dataset.npz")
@@ -48,13 +50,14 @@ def main() -> None:
                          behaviour_id=seg.behaviour_id[top],
                          behaviour_names=seg.behaviour_names,
                          scores={k: v[top] for k, v in seg.scores.items()})
-        cfg = GaussianConfig(method="sft", hidden=(256, 256), lr=1e-4, batch=32,
+        cfg = GaussianConfig(method="sft", hidden=(256, 256), lr=args.lr, batch=32,
                              bc_steps=args.steps, steps=0, warmup=0, eval_every=1000)
         score = seg.scores["advantage"].sum(-1)
         top = np.arange(len(score))
     else:
-        cfg = GaussianConfig(method=args.method, hidden=(256, 256), lr=1e-4, batch=32,
-                             bc_steps=2000, steps=args.steps, warmup=500, eval_every=1000)
+        cfg = GaussianConfig(method=args.method, hidden=(256, 256), lr=args.lr, batch=32,
+                             bc_steps=args.bc_steps, steps=args.steps, warmup=500,
+                             eval_every=1000)
     obs = torch.from_numpy(np.array(seg.obs))  # a writable copy
     act = torch.from_numpy(np.array(seg.actions))
     rest = np.setdiff1d(np.arange(len(score)), top)

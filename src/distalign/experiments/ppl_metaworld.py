@@ -19,8 +19,11 @@ Presets:
 - ``smoke``: one task, tiny datasets and networks; used by tests.
 - ``quick``: button-press and drawer-open, both kinds, dense pairs (512 segments), 2 seeds,
   2k BC + 8k preference steps at batch 32, 25 evaluation episodes every 2k steps, on
-  goal-biased behaviour data. Sparse pairs, the other four tasks and the paper's step
-  counts are left out; at 10k steps even BC is still improving.
+  goal-biased behaviour data, learning rate 1e-3. Sparse pairs, the other four tasks and
+  the paper's step counts are left out. The learning rate is not Table C.3's 1e-4: at batch
+  32 and 10k steps, 1e-4 leaves BC unconverged (SFT at 8-24 % success on data with 49 %, a
+  pilot), so every method would be compared half-trained; at 1e-3 BC reaches the data's
+  level within the 2k BC steps. ``paper`` keeps 1e-4.
 - ``paper``: Tables C.1/C.3 (all six tasks, 4 seeds, 200k BC + 300k steps, batch 96, dense
   2.5k and sparse 20k segments); that scale needs a GPU.
 """
@@ -50,7 +53,7 @@ PRESETS = {
               "pairings": ["dense"], "seeds": 2, "segments": {"dense": 512, "sparse": 4096},
               "segment_length": 64, "sigmas": None, "hidden": [256, 256], "batch": 32,
               "bc_steps": 2000, "steps": 8000, "warmup": 500, "eval_every": 2000,
-              "eval_episodes": 25, "lookahead": 4, "lr": 1e-4, "calibrate_episodes": 40},
+              "eval_episodes": 25, "lookahead": 4, "lr": 1e-3, "calibrate_episodes": 40},
     "paper": {"tasks": ["bin-picking", "button-press", "door-open", "drawer-open",
                         "plate-slide", "sweep-into"], "kinds": ["homogeneous", "heterogeneous"],
               "pairings": ["dense", "sparse"], "seeds": 4,
