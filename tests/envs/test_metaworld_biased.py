@@ -79,3 +79,12 @@ def test_per_episode_displacement_is_bounded_and_redrawn():
     norms = np.linalg.norm(offsets, axis=1)
     assert norms.max() <= 0.2 + 1e-12 and len({tuple(o) for o in offsets}) == 50
     assert 0.07 < norms.mean() < 0.13  # U[0, 2b] has mean b
+
+
+def test_calibration_searches_each_behaviours_own_range():
+    """b is searched in metres (PARAM_BOUNDS), not on the noise scale's [0.05, 4]."""
+    from distalign.envs.metaworld import PARAM_BOUNDS, calibrate
+
+    cal = calibrate("button-press", targets=(0.5,), episodes=1, iterations=0,
+                    behaviour="goal-biased")
+    assert cal[0.5].sigma in PARAM_BOUNDS["goal-biased"]
