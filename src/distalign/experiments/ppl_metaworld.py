@@ -196,7 +196,8 @@ def _curves(results: dict, p: dict, out: Path) -> None:
 
     combos = [(k, pr) for k in p["kinds"] for pr in p["pairings"]]
     fig, axes = plt.subplots(len(combos), len(p["tasks"]),
-                             figsize=(4 * len(p["tasks"]), 3 * len(combos)), squeeze=False)
+                             figsize=(4 * len(p["tasks"]), 3 * len(combos)), squeeze=False,
+                             layout="constrained")
     for i, (kind, pairing) in enumerate(combos):
         for j, task in enumerate(p["tasks"]):
             ax = axes[i][j]
