@@ -82,3 +82,21 @@ def test_bad_requests_are_refused(tmp_path, capsys):
     assert main(["data", "minari", "--task", "button-press", "--segments", "4",
                  "--out", str(tmp_path)]) == 2
     assert "unknown dataset source" in capsys.readouterr().err
+
+
+def test_a_rerun_reuses_the_calibration(tmp_path, monkeypatch):
+    """Resuming a generation does not calibrate again (it costs ~10 x episodes rollouts)."""
+    import distalign.envs.metaworld as mw
+
+    kw = dict(seed=0, calibrate_episodes=1, segment_length=16, segments_per_episode=2,
+              episodes_per_part=1, workers=1, quiet=True)
+    first = generate("button-press", "homogeneous", "dense", 2, tmp_path, **kw)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("calibrated again")
+
+    monkeypatch.setattr(mw, "calibrate", refuse)
+    again = generate("button-press", "homogeneous", "dense", 2, tmp_path, **kw)
+    assert again["sigmas"] == first["sigmas"]
+    with pytest.raises(AssertionError, match="calibrated again"):  # a new key recalibrates
+        generate("button-press", "homogeneous", "dense", 2, tmp_path, **{**kw, "seed": 1})

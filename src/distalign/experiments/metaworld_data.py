@@ -33,12 +33,14 @@ Per-step regret labels (V*(s_t) - Q^{pi_b}(s_t, a_t)) would need Monte-Carlo ove
 behaviour's noise at every step, about 10^3 more simulation. They are not generated.
 
 Generation is split into parts of a few episodes, each written atomically to
-``OUT/parts/`` (``experiments.common.run_jobs``). A rerun resumes, shows progress, and reports
+``OUT/parts/`` (``experiments.common.run_jobs``), and the calibration is kept in
+``OUT/calibration.json``. A rerun resumes, shows progress, and reports
 environment steps per second, oracle rollouts included.
 """
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -132,6 +134,30 @@ def generation_part(task: str, seed: int, part: int, episodes: int, kind: str,
     return res
 
 
+def _calibration(out: Path, task: str, behaviour: str, episodes: int, seed: int
+                 ) -> tuple[dict[str, float], dict]:
+    """The p20/p50 parameters, calibrated once per dataset folder: a rerun (a resume) reads
+    ``OUT/calibration.json`` instead of spending ~10 x ``episodes`` rollouts again, as long as
+    task, behaviour, episode count and seed are unchanged."""
+    from distalign.envs.metaworld import calibrate
+
+    key = {"task": task, "behaviour": behaviour, "episodes": episodes, "seed": seed}
+    cache = out / "calibration.json"
+    if cache.exists():
+        try:
+            saved = json.loads(cache.read_text())
+        except (OSError, ValueError):
+            saved = {}
+        if saved.get("key") == key:
+            return saved["sigmas"], saved["calibration"]
+    cal = calibrate(task, targets=(0.2, 0.5), episodes=episodes, seed=seed, behaviour=behaviour)
+    sigmas = {"p20": float(cal[0.2].sigma), "p50": float(cal[0.5].sigma)}
+    calibration = {"p20": float(cal[0.2].success_rate), "p50": float(cal[0.5].success_rate),
+                   "episodes": episodes}
+    write_json(cache, {"key": key, "sigmas": sigmas, "calibration": calibration})
+    return sigmas, calibration
+
+
 def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, seed: int = 0,
              sigmas: dict[str, float] | None = None, calibrate_episodes: int = 20,
              labels: str = "deterministic", segment_length: int = SEGMENT_LENGTH,
@@ -139,7 +165,7 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
              workers: int | None = None, quiet: bool = False, behaviour: str = "goal-biased"
              ) -> dict:
     """Write ``OUT/dataset.npz`` (format of ``preference.data``) and ``OUT/results.json``."""
-    from distalign.envs.metaworld import calibrate, resolve_task
+    from distalign.envs.metaworld import resolve_task
     from distalign.preference.data import (
         Labeler,
         SegmentSet,
@@ -159,11 +185,7 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
     out = Path(out)
     names = [n for n, _ in KINDS[kind]]
     if sigmas is None:
-        cal = calibrate(task, targets=(0.2, 0.5), episodes=calibrate_episodes, seed=seed,
-                        behaviour=behaviour)
-        sigmas = {"p20": float(cal[0.2].sigma), "p50": float(cal[0.5].sigma)}
-        calibration = {"p20": float(cal[0.2].success_rate), "p50": float(cal[0.5].success_rate),
-                       "episodes": calibrate_episodes}
+        sigmas, calibration = _calibration(out, task, behaviour, calibrate_episodes, seed)
     else:
         require(all(n in sigmas for n in names), f"sigmas needed for {names}")
         calibration = None
