@@ -541,9 +541,10 @@ def calibrate(task: str, targets: Sequence[float] = (0.2, 0.5), episodes: int = 
     relying on it.
     """
     name = resolve_task(task)
-    lo, hi = (float(b) for b in (sigma_bounds or PARAM_BOUNDS.get(behaviour, (0.05, 4.0))))
+    bounds = sigma_bounds or PARAM_BOUNDS.get(behaviour, PARAM_BOUNDS["noisy"])
+    lo, hi = (float(b) for b in bounds)
     require(0 < lo < hi and math.isfinite(hi), f"sigma_bounds must be 0 < low < high, got "
-            f"{sigma_bounds!r}")
+            f"{bounds!r}")
     require(isinstance(iterations, int) and iterations >= 0, "iterations must be >= 0")
     for target in targets:
         require(0.0 <= float(target) <= 1.0, f"target success rates must lie in [0, 1], "

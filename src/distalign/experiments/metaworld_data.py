@@ -40,7 +40,6 @@ environment steps per second, oracle rollouts included.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -48,7 +47,7 @@ import numpy as np
 
 from distalign.errors import require
 from distalign.experiments.common import Job, default_workers, run_jobs
-from distalign.io import write_config, write_json
+from distalign.io import read_json, write_config, write_json
 
 KINDS = {"homogeneous": (("p50", 1.0),), "heterogeneous": (("p20", 0.5), ("p50", 0.5))}
 SEGMENT_LENGTH = 64
@@ -145,7 +144,7 @@ def _calibration(out: Path, task: str, behaviour: str, episodes: int, seed: int
     cache = out / "calibration.json"
     if cache.exists():
         try:
-            saved = json.loads(cache.read_text())
+            saved = read_json(cache)
         except (OSError, ValueError):
             saved = {}
         if saved.get("key") == key:
