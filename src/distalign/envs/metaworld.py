@@ -672,3 +672,77 @@ def check_advantage_oracle(task: str, seed: int = 0, sigma: float = 1.0, length:
         stepwise += gamma**t * (q - v[t])
     return {"telescoped": telescoped, "stepwise": stepwise,
             "abs_error": abs(telescoped - stepwise)}
+
+
+# ------------------------------------------------------------------- online episodes + oracle
+ORACLE_SCORERS = ("advantage", "reward")
+
+
+def window_starts(segment_length: int, rng: np.random.Generator,
+                  episode_length: int = EPISODE_LENGTH) -> np.ndarray:
+    """Starts of the candidate query segments of one episode: the episode cut into
+    ``episode_length // T`` back-to-back windows after a random offset in
+    [0, episode_length mod T]. Back-to-back windows share their boundary states, so the
+    advantage oracle needs K + 1 expert values for K windows instead of 2K."""
+    T = int(segment_length)
+    require(1 <= T <= episode_length, f"segment length must be in [1, {episode_length}], "
+                                      f"got {segment_length!r}")
+    K = episode_length // T
+    offset = int(rng.integers(0, episode_length - K * T + 1))
+    return offset + T * np.arange(K, dtype=np.int64)
+
+
+def record_episode(env: GoalObservableMetaWorld, act, rng: np.random.Generator,
+                   segment_length: int, scorer: str = "advantage",
+                   scratch: GoalObservableMetaWorld | None = None,
+                   expert: ExpertPolicy | None = None) -> dict[str, np.ndarray]:
+    """One episode of an online learner, cut into oracle-scored candidate query windows.
+
+    ``act(obs, rng) -> (action, label_mean)`` is the learner's policy (the label mean is the
+    behaviour's Gaussian mean at ``obs``; a tanh policy may return its pre-squash mean or
+    zeros when it has no use for labels). Returns ``obs`` (T_ep, d), ``next_obs``, ``actions``,
+    ``label_mean``, ``rewards``, ``success`` (T_ep,) and ``starts`` (K,) with ``terms``
+    (K, T) per-step scores of each window:
+
+    * ``"reward"``: r_t (B-Pref's partial return);
+    * ``"advantage"``: the terms of CPL's optimal-advantage sum r_t - V*(s_0) [first step]
+      + V*(s_T) [last step], exact under MuJoCo's deterministic dynamics (see
+      :func:`advantage_sum`; V* is one expert rollout from a restored snapshot, and
+      ``scratch`` is the env those rollouts run in).
+    """
+    require(scorer in ORACLE_SCORERS, f"oracle scorer must be one of "
+                                      f"{', '.join(ORACLE_SCORERS)}, got {scorer!r}")
+    n = env.episode_length
+    starts = window_starts(segment_length, rng, n)
+    T = int(segment_length)
+    bounds = set(starts.tolist()) | {int(s) + T for s in starts}
+    snaps: dict[int, tuple] = {}
+    obs, _ = env.reset()
+    d = obs.shape[0]
+    out = {"obs": np.empty((n, d), np.float32), "next_obs": np.empty((n, d), np.float32),
+           "actions": np.empty((n, ACTION_DIM), np.float32),
+           "label_mean": np.empty((n, ACTION_DIM), np.float32),
+           "rewards": np.empty(n, np.float32), "success": np.zeros(n, bool)}
+    for t in range(n):
+        if scorer == "advantage" and t in bounds:
+            snaps[t] = (get_state(env), obs.copy())
+        a, mu = act(obs.astype(np.float32), rng)
+        out["obs"][t] = obs
+        out["actions"][t] = a
+        out["label_mean"][t] = mu
+        obs, r, _, _, info = env.step(out["actions"][t])
+        out["next_obs"][t] = obs
+        out["rewards"][t] = r
+        out["success"][t] = info["success"]
+    idx = starts[:, None] + np.arange(T)[None, :]
+    terms = out["rewards"][idx].astype(np.float64)
+    if scorer == "advantage":
+        require(scratch is not None and expert is not None,
+                "the advantage oracle needs a scratch env and the expert")
+        values = {t: (expert_value(scratch, *snaps[t], expert) if t < n else 0.0)
+                  for t in sorted(bounds)}
+        terms[:, 0] -= [values[int(s)] for s in starts]
+        terms[:, -1] += [values[int(s) + T] for s in starts]
+    out["starts"] = starts
+    out["terms"] = terms
+    return out

@@ -1,0 +1,365 @@
+"""Online PPL (§5.3.4, App. C.4.5, Table C.2): policy-labeled preference learning from scratch.
+
+In the online setting every segment's behaviour policy is known exactly: it is the actor that
+rolled it out. PPL's policy labels then cost nothing. The loop repeats three phases:
+
+1. **Rollouts.** ``rollout_steps`` environment steps (1,000 in Table C.2, four 250-step
+   episodes) with actions sampled from the current Gaussian actor N(mu_psi(s), e^{-1} I) and
+   no other exploration. Each step stores the actor's mean at that state, which is the exact
+   policy label, and the actor's parameters are kept for the last ``history`` phases (the
+   "stored actor parameters at rollout time"; the label means are what the KL needs).
+2. **Queries.** The most recent policy is compared with one drawn uniformly from the last
+   ``history`` = 25 policies. The recent policy's candidate segments are over-sampled 3x and
+   ranked by their PPL score (negative regret) under the current policy; the top
+   ``queries`` are kept. The other policy's segments are drawn uniformly. The teacher
+   (:mod:`distalign.preference.teacher`, on the oracle scores) labels each pair.
+3. **Update.** ``epochs`` passes of minibatch Adam over *all* queries collected so far, with
+   the PPL loss at lambda = 1 (no asymmetric regulariser online, Table C.2), alpha = 0.1 and
+   the L-step look-ahead of §5.2.3.
+
+Choices where the text is silent or ambiguous (each a config field):
+
+* **Candidate segments.** Each episode is cut into back-to-back windows of ``segment``
+  steps after a random offset (``envs.metaworld.window_starts``; 7 windows of 32 per
+  250-step episode, 28 per phase). The oracle scores each window exactly when the episode
+  ends. The recent policy's over-sampling draws ``min(3 n, pool)`` windows: with
+  button-press's budget (20 queries per phase) the pool of 28 caps it below 3x.
+* **Ranking.** "Ranked based on their regret scores relative to the current policy; the
+  top-ranked are retained" is read as the highest PPL score, i.e. the lowest regret
+  ``-S = -alpha sum_t [log pi_psi(a_t|s_t) - lookahead KL]`` (``rank="top"``). Right after the
+  rollouts the current policy *is* the recent one, so the KL terms vanish and the ranking is by
+  the likelihood of the taken actions. ``rank="bottom"`` keeps the highest-regret segments
+  and ``rank="none"`` skips the ranking.
+* **First phase.** With no earlier policy, phase 0 compares the recent policy with itself.
+* **Look-ahead L.** Table C.2 gives none; Fig. C.13 ablates L in {5, 10, 20}. The default
+  is 10.
+* **Epochs, batch.** Not given; defaults 5 epochs of batch 64 per update phase.
+* **Budget.** ``max_feedback`` queries in all, ``queries`` per phase (the study derives it
+  from the budget). A query the teacher skips still counts, as in B-Pref.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import pickle
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from distalign.errors import require
+from distalign.preference import losses as L
+from distalign.preference.gaussian import GaussianPolicy
+from distalign.preference.teacher import TeacherConfig, teacher_answers
+
+RANKS = ("top", "bottom", "none")
+
+
+@dataclass(frozen=True)
+class OnlinePPLConfig:
+    """Hyperparameters; defaults from Table C.2 and App. C.4.5 (silent ones: module docstring)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    log_std: float = -1.0
+    lr: float = 3e-4
+    alpha: float = 0.1
+    lam: float = 1.0
+    lookahead: int = 10
+    boundary: str = "zero"
+    segment: int = 32
+    rollout_steps: int = 1000
+    queries: int = 10
+    max_feedback: int = 10_000
+    history: int = 25
+    oversample: int = 3
+    rank: str = "top"
+    epochs: int = 5
+    batch: int = 64
+    total_steps: int = 1_000_000
+    eval_every: int = 10_000
+    scorer: str = "advantage"
+    checkpoint_every: int = 50_000
+
+    def __post_init__(self) -> None:
+        from distalign.envs.metaworld import EPISODE_LENGTH, ORACLE_SCORERS
+
+        require(self.lr > 0 and self.alpha > 0, "lr and alpha must be > 0")
+        require(self.lam >= 0, f"lam must be >= 0, got {self.lam}")
+        require(self.lookahead >= 0, f"lookahead L must be >= 0, got {self.lookahead}")
+        require(2 <= self.segment <= EPISODE_LENGTH,
+                f"segment must be in [2, {EPISODE_LENGTH}], got {self.segment}")
+        require(self.lookahead < self.segment,
+                f"a look-ahead L = {self.lookahead} needs segments longer than L "
+                f"(segment = {self.segment})")
+        require(self.rollout_steps >= EPISODE_LENGTH and self.rollout_steps % EPISODE_LENGTH == 0,
+                f"rollout_steps must be a positive multiple of the {EPISODE_LENGTH}-step "
+                f"episode, got {self.rollout_steps}")
+        require(self.queries >= 1 and self.max_feedback >= 0,
+                "queries per phase must be >= 1 and max_feedback >= 0")
+        require(self.history >= 1 and self.oversample >= 1, "history and oversample must be >= 1")
+        require(self.rank in RANKS, f"rank must be one of {', '.join(RANKS)}, got {self.rank!r}")
+        require(self.epochs >= 0 and self.batch >= 1, "epochs >= 0 and batch >= 1")
+        require(self.total_steps >= self.rollout_steps,
+                f"total_steps must be >= rollout_steps ({self.rollout_steps})")
+        require(self.eval_every >= 1 and self.checkpoint_every >= 1,
+                "eval_every and checkpoint_every must be >= 1")
+        require(self.scorer in ORACLE_SCORERS,
+                f"oracle scorer must be one of {', '.join(ORACLE_SCORERS)}, got {self.scorer!r}")
+        require(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+                "hidden sizes must be >= 1")
+
+    def replace(self, **kw) -> OnlinePPLConfig:
+        return dataclasses.replace(self, **kw)
+
+
+# ------------------------------------------------------------------------------ pure pieces
+
+
+def ppl_scores(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tensor,
+               label_mean: torch.Tensor, cfg: OnlinePPLConfig) -> torch.Tensor:
+    """Each segment's PPL score S = alpha sum_t [log pi_psi(a_t|s_t) - w_t KL(pi_label ||
+    pi_psi; s_t)] (the negative regret of Eq. 5.3 with the look-ahead of §5.2.3), (B,).
+
+    ``ppl_logits(first, second)`` is S(first) - lam S(second); this is one side of it."""
+    mu = policy.mean(obs)
+    lp = policy.log_prob_at(mu, act)
+    kl = L.gaussian_kl(label_mean, policy.log_std, mu, policy.log_std)
+    w = L.lookahead_weights(lp.shape[-1], cfg.lookahead, cfg.boundary, dtype=lp.dtype)
+    return cfg.alpha * (lp.sum(-1) - (kl * w).sum(-1))
+
+
+def choose_recent(scores: np.ndarray, n: int, oversample: int, rank: str,
+                  rng: np.random.Generator) -> np.ndarray:
+    """App. C.4.5's selection among the recent policy's K windows: draw ``min(oversample n, K)``
+    without replacement, rank them by ``scores`` (higher = less regret) and keep ``n``
+    (``rank="top"``: the highest; ``"bottom"``: the lowest; ``"none"``: as drawn). With fewer
+    than ``n`` windows every window is used and the rest is drawn with replacement."""
+    K = len(scores)
+    require(K >= 1 and n >= 1, "need at least one window and one query")
+    draw = rng.choice(K, size=min(oversample * n, K), replace=False)
+    if rank != "none":
+        order = np.argsort(-np.asarray(scores)[draw], kind="stable")
+        draw = draw[order if rank == "top" else order[::-1]]
+    keep = draw[:n]
+    if len(keep) < n:
+        keep = np.concatenate([keep, rng.choice(K, size=n - len(keep), replace=True)])
+    return keep
+
+
+def choose_other(K: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """The comparison policy's windows: uniform without replacement (with, if K < n)."""
+    return rng.choice(K, size=n, replace=K < n)
+
+
+class QueryStore:
+    """All answered queries so far: both segments' obs, actions, policy-label means and the
+    teacher's label y = P(first preferred). Grows by whole phases (arrays are concatenated)."""
+
+    KEYS = ("obs", "actions", "label_mean")
+
+    def __init__(self) -> None:
+        self.data: dict[str, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return 0 if not self.data else len(self.data["label"])
+
+    def add(self, first: dict[str, np.ndarray], second: dict[str, np.ndarray],
+            label: np.ndarray) -> None:
+        new = {k: np.stack([first[k], second[k]], axis=1) for k in self.KEYS}
+        new["label"] = np.asarray(label, np.float32)
+        for k, v in new.items():
+            self.data[k] = v if k not in self.data else np.concatenate([self.data[k], v])
+
+    def tensors(self, idx: np.ndarray | slice) -> dict[str, torch.Tensor]:
+        return {k: torch.from_numpy(np.ascontiguousarray(v[idx])) for k, v in self.data.items()}
+
+
+def pair_logits(policy: GaussianPolicy, batch: dict[str, torch.Tensor], cfg: OnlinePPLConfig
+                ) -> torch.Tensor:
+    """PPL(lambda) logits (App. C.3, :func:`losses.ppl_logits`) of a batch of stored queries,
+    with the exact Gaussian KL of each segment's recorded policy label."""
+    mu = policy.mean(batch["obs"])  # (B, 2, T, D)
+    lp = policy.log_prob_at(mu, batch["actions"])
+    kl = L.gaussian_kl(batch["label_mean"], policy.log_std, mu, policy.log_std)
+    return L.ppl_logits(lp[:, 0], lp[:, 1], kl[:, 0], kl[:, 1], lam=cfg.lam, L=cfg.lookahead,
+                        alpha=cfg.alpha, boundary=cfg.boundary)
+
+
+def query_accuracy(policy: GaussianPolicy, store: QueryStore, idx: np.ndarray,
+                   cfg: OnlinePPLConfig) -> float:
+    """Fraction of the strict queries ``idx`` whose preferred side has the larger PPL logit
+    (NaN when none is strict)."""
+    with torch.no_grad():
+        b = store.tensors(idx)
+        logit = pair_logits(policy, b, cfg).numpy()
+    y = b["label"].numpy()
+    strict = y != 0.5
+    if not strict.any():
+        return float("nan")
+    return float(np.mean((logit[strict] > 0) == (y[strict] > 0.5)))
+
+
+# ------------------------------------------------------------------------------ the loop
+
+
+def _windows(ep: dict[str, np.ndarray], T: int) -> dict[str, np.ndarray]:
+    idx = ep["starts"][:, None] + np.arange(T)[None, :]
+    return {"obs": ep["obs"][idx], "actions": ep["actions"][idx],
+            "label_mean": ep["label_mean"][idx], "terms": ep["terms"]}
+
+
+def _cat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _take(w: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: v[idx] for k, v in w.items()}
+
+
+def n_parameters(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, seed: int,
+                     on_eval: Callable[[int, GaussianPolicy], None] | None = None,
+                     checkpoint: Path | None = None) -> dict:
+    """Run online PPL on a MetaWorld task from scratch; returns curves and counters.
+
+    ``on_eval(env_step, policy)`` is called every ``eval_every`` environment steps (at phase
+    ends; ``policy.act(obs)`` is the mean action). With ``checkpoint`` the whole state is saved
+    atomically every ``checkpoint_every`` steps and a rerun continues from it.
+
+    Returns ``env_steps``, ``eval_steps``, ``feedback`` (queries asked by each evaluation),
+    ``heldout_accuracy`` (per phase: accuracy of the policy's PPL logits on that phase's new
+    queries *before* it trains on them), ``seconds``, ``n_parameters``, and the objects
+    ``policy``, ``store`` (every answered query) and ``bank`` (the last ``history`` phases:
+    their windows and the actor parameters that rolled them out).
+    """
+    from distalign.envs.metaworld import ExpertPolicy, make_env, record_episode
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng([seed, 7])
+    env = make_env(task, seed)
+    scratch = make_env(task, seed + 500_000)
+    expert = ExpertPolicy(task) if cfg.scorer == "advantage" else None
+    obs_dim = env.observation_space.shape[0]
+    policy = GaussianPolicy(obs_dim, 4, cfg.hidden, cfg.log_std)
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    store = QueryStore()
+    bank: deque = deque(maxlen=cfg.history)
+    st = {"step": 0, "feedback": 0, "eval_steps": [], "feedback_at_eval": [],
+          "heldout_accuracy": [], "train_success": [], "seconds": 0.0}
+    if checkpoint is not None and Path(checkpoint).exists():
+        _load(Path(checkpoint), policy, opt, store, bank, st, rng, env)
+    t0 = time.perf_counter() - st["seconds"]
+    std = math.exp(cfg.log_std)
+
+    def act(o: np.ndarray, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            mu = policy.mean(torch.from_numpy(o)).numpy()
+        return mu + std * r.standard_normal(mu.shape).astype(np.float32), mu
+
+    episodes_per_phase = cfg.rollout_steps // env.episode_length
+    while st["step"] < cfg.total_steps:
+        # (i) rollouts with the current actor; its parameters are the policy label
+        eps = [record_episode(env, act, rng, cfg.segment, cfg.scorer, scratch, expert)
+               for _ in range(episodes_per_phase)]
+        st["step"] += cfg.rollout_steps
+        st["train_success"].append(float(np.mean([e["success"].any() for e in eps])))
+        windows = _cat([_windows(e, cfg.segment) for e in eps])
+        snapshot = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        bank.append({"windows": windows, "actor": snapshot})
+        # (ii) queries: recent policy vs one of the last `history`, teacher labels
+        n = min(cfg.queries, cfg.max_feedback - st["feedback"])
+        if n > 0:
+            other = bank[int(rng.integers(len(bank) - 1))] if len(bank) > 1 else bank[-1]
+            with torch.no_grad():
+                scores = ppl_scores(policy, *(torch.from_numpy(windows[k]) for k in
+                                              ("obs", "actions", "label_mean")), cfg).numpy()
+            first = _take(windows, choose_recent(scores, n, cfg.oversample, cfg.rank, rng))
+            second = _take(other["windows"], choose_other(len(other["windows"]["terms"]), n,
+                                                          rng))
+            scale = float(np.abs(windows["terms"].sum(1)).mean())
+            ans = teacher_answers(teacher, first["terms"], second["terms"], rng, scale=scale,
+                                  telescoped=cfg.scorer == "advantage")
+            st["feedback"] += n
+            if ans.kept.any():
+                before = len(store)
+                store.add(_take(first, ans.kept), _take(second, ans.kept), ans.label[ans.kept])
+                st["heldout_accuracy"].append(
+                    query_accuracy(policy, store, np.arange(before, len(store)), cfg))
+        # (iii) policy update over every query so far
+        if len(store):
+            for _ in range(cfg.epochs):
+                perm = rng.permutation(len(store))
+                for i in range(0, len(perm), cfg.batch):
+                    b = store.tensors(perm[i:i + cfg.batch])
+                    loss = L.preference_loss(pair_logits(policy, b, cfg), b["label"])
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+        if st["step"] % cfg.eval_every == 0 or st["step"] >= cfg.total_steps:
+            st["eval_steps"].append(st["step"])
+            st["feedback_at_eval"].append(st["feedback"])
+            if on_eval is not None:
+                on_eval(st["step"], policy)
+        st["seconds"] = time.perf_counter() - t0
+        if checkpoint is not None and (st["step"] % cfg.checkpoint_every == 0
+                                       or st["step"] >= cfg.total_steps):
+            _save(Path(checkpoint), policy, opt, store, bank, st, rng, env)
+    return {"env_steps": st["step"], "eval_steps": np.array(st["eval_steps"]),
+            "feedback": np.array(st["feedback_at_eval"]),
+            "heldout_accuracy": np.array(st["heldout_accuracy"], dtype=np.float64),
+            "train_success": np.array(st["train_success"]), "seconds": st["seconds"],
+            "n_parameters": n_parameters(policy), "policy": policy, "store": store,
+            "bank": list(bank)}
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+
+def _save(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,
+          rng: np.random.Generator, env) -> None:
+    """Everything the loop needs to continue bit-for-bit, as tensors and plain Python values
+    (loadable with ``weights_only=True``), written to a temp file and renamed into place."""
+    state = {
+        "policy": policy.state_dict(), "opt": opt.state_dict(),
+        "store": {k: torch.from_numpy(v) for k, v in store.data.items()},
+        "bank": [{"windows": {k: torch.from_numpy(v) for k, v in b["windows"].items()},
+                  "actor": b["actor"]} for b in bank],
+        "st": st, "rng": rng.bit_generator.state,
+        "env_rng": env.unwrapped.np_random.bit_generator.state,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _load(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,
+          rng: np.random.Generator, env) -> None:
+    from distalign.errors import UserError
+
+    try:
+        state = torch.load(path, weights_only=True)
+        policy.load_state_dict(state["policy"])
+        opt.load_state_dict(state["opt"])
+    except (RuntimeError, KeyError, EOFError, ValueError, OSError,
+            pickle.UnpicklingError) as e:
+        raise UserError(f"cannot resume from {path}: {e.__class__.__name__}: "
+                        f"{str(e).splitlines()[0] if str(e) else 'unreadable checkpoint'}"
+                        ) from None
+    store.data = {k: v.numpy() for k, v in state["store"].items()}
+    bank.clear()
+    for b in state["bank"]:
+        bank.append({"windows": {k: v.numpy() for k, v in b["windows"].items()},
+                     "actor": b["actor"]})
+    st.update(state["st"])
+    rng.bit_generator.state = state["rng"]
+    env.unwrapped.np_random.bit_generator.state = state["env_rng"]
