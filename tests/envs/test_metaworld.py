@@ -325,3 +325,24 @@ def test_success_rate_and_calibration_smoke(metaworld):
     assert len(rows) == 1 and isinstance(rows[0], CalibrationRow)
     assert rows[0].task == task and rows[0].expert_success == 1.0
     assert task in format_calibration_table(rows)
+
+
+def test_record_episode_windows_and_advantage_oracle(metaworld):
+    """The expert's own windows have zero optimal advantage (A* = Q* - V* = 0 along pi*),
+    windows are back-to-back, and inner terms are the rewards."""
+    env, scratch = make_env("drawer-open", 0), make_env("drawer-open", 1)
+    expert = ExpertPolicy("drawer-open")
+    ep = dmw.record_episode(env, lambda o, r: (expert.mean(o), expert.mean(o)),
+                            np.random.default_rng(0), 32, "advantage", scratch, expert)
+    starts = ep["starts"]
+    assert len(starts) == 7 and 0 <= starts[0] <= 250 - 7 * 32
+    np.testing.assert_array_equal(np.diff(starts), 32)
+    assert ep["rewards"].sum() > 100  # the expert earns reward; its advantages still vanish
+    np.testing.assert_allclose(ep["terms"].sum(1), 0.0, atol=1e-3)
+    idx = starts[:, None] + np.arange(32)
+    np.testing.assert_allclose(ep["terms"][:, 1:-1], ep["rewards"][idx][:, 1:-1])
+    noisy = dmw.NoisyExpert("drawer-open", 1.0)
+    ep2 = dmw.record_episode(env, lambda o, r: noisy.act(o, r)[:2], np.random.default_rng(1),
+                             32, "reward")
+    np.testing.assert_allclose(ep2["terms"], ep2["rewards"][ep2["starts"][:, None]
+                                                           + np.arange(32)])
