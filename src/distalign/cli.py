@@ -38,6 +38,9 @@ STUDIES = {
                         "density reconstruction"),
     "ppl-tabular": ("ppl_tabular", "run_ppl_tabular",
                     "Table 5.2 shape on exact MaxEnt MDPs: BC, SFT, CPL, DPO, PPL, PPL-det"),
+    "ppl-online": ("ppl_online", "run_ppl_online",
+                   "Fig. 5.6, C.11-C.13: online PPL vs PEBBLE on MetaWorld, query and look-ahead "
+                   "ablations"),
     "ppl-metaworld": ("ppl_metaworld", "run_ppl_metaworld",
                       "Table 5.2 / Fig. 5.5 on generated MetaWorld data: SFT, CPL, PPL, "
                       "PPL-det, P-IQL"),
