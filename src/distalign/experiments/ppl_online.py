@@ -98,7 +98,8 @@ def _configs(task: str, method: str, p: dict, budget: int, lookahead: int | None
     cfg = PebbleConfig(total_steps=p["total_steps"], eval_every=p["eval_every"],
                        scorer=p["scorer"], max_feedback=budget, **p["pebble"])
     first = cfg.num_seed_steps + cfg.num_unsup_steps
-    sessions = max(1, (cfg.total_steps - first) // cfg.num_interact + 1)
+    # sessions run before the episode that starts at their step: none at total_steps
+    sessions = max(1, (cfg.total_steps - first - 1) // cfg.num_interact + 1)
     return cfg.replace(reward_batch=max(1, math.ceil(budget / sessions)))
 
 
