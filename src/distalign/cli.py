@@ -223,6 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--games", default=None,
                    help="atari, pong-schedules: comma-separated games (e.g. Pong,Breakout) or "
                         "'all' for the 55 of Table A.2; default: the preset's")
+    r.add_argument("--teacher", action="append", default=[], metavar="KEY=VALUE",
+                   help="ppl-online: the scripted teacher's B-Pref parameters (beta, gamma, "
+                        "eps_mistake, skip, equal), e.g. --teacher beta=1 --teacher "
+                        "eps_mistake=0.1; default: the oracle teacher")
 
     from distalign.experiments.sweep import add_sweep_parser
 
@@ -389,6 +393,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             games = "all" if args.games == "all" else [g for g in args.games.split(",") if g]
             require(games == "all" or len(games) >= 1, "--games needs at least one game")
         extra = {"overrides": {"protocol": args.protocol, "games": games}}
+    if args.teacher:
+        require(args.study == "ppl-online", f"--teacher applies to ppl-online, not {args.study}")
+        from distalign.preference.teacher import TeacherConfig
+
+        teacher = _parse_env_args(args.teacher, "--teacher")
+        fields = set(TeacherConfig.__dataclass_fields__)
+        unknown = sorted(set(teacher) - fields)
+        require(not unknown, f"unknown teacher parameter {(unknown or [''])[0]!r}; choose "
+                             f"from {', '.join(sorted(fields))}")
+        try:
+            TeacherConfig(**teacher)
+        except TypeError as e:
+            raise UserError(f"bad --teacher value: {e}") from None
+        extra = {"overrides": {"teacher": teacher}}
     t0 = time.perf_counter()
     results = fn(args.preset, args.out, quiet=args.quiet, workers=args.workers, **extra)
     print(results["table_md"], end="")

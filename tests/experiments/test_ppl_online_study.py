@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 pytest.importorskip("metaworld")
@@ -58,3 +59,32 @@ def main_exit(argv: list[str]) -> int:
         return main(argv)
     except SystemExit as e:
         return int(e.code)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["reproduce", "nchain", "--teacher", "beta=1"], "applies to ppl-online"),
+    (["reproduce", "ppl-online", "--teacher", "temperature=1"], "unknown teacher parameter"),
+    (["reproduce", "ppl-online", "--teacher", "eps_mistake=0.9"], "eps_mistake"),
+    (["reproduce", "ppl-online", "--teacher", "beta"], "KEY=VALUE"),
+])
+def test_bad_teacher_options_are_one_clear_error(argv, message, capsys, tmp_path):
+    assert main_exit(argv + ["--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_noisy_teacher_reaches_the_runs(tmp_path):
+    """--teacher is part of each run's identity and reaches the teacher: rerunning into the
+    same directory with a noisy teacher retrains instead of reusing the oracle's run."""
+    from distalign.experiments.ppl_online import run_ppl_online
+
+    p = {"tasks": ["button-press"], "ablation_tasks": [], "total_steps": 500, "eval_every": 500,
+         "smoke_budget": 40}
+    part = tmp_path / "parts" / "button-press__ppl__q1__LNone__s0.npz"
+    run_ppl_online("smoke", tmp_path, quiet=True, workers=1, overrides={**p, "teacher": {}})
+    oracle = np.load(part, allow_pickle=False)["heldout_accuracy"]
+    run_ppl_online("smoke", tmp_path, quiet=True, workers=1,
+                   overrides={**p, "teacher": {"eps_mistake": 0.5, "beta": 0.1}})
+    noisy = np.load(part, allow_pickle=False)["heldout_accuracy"]
+    assert json.loads((tmp_path / "config.json").read_text())["teacher"]["eps_mistake"] == 0.5
+    assert not np.array_equal(oracle, noisy)

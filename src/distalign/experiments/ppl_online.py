@@ -324,6 +324,8 @@ def _curves(res: dict, p: dict, out: Path) -> None:
     save_figure(fig, out / "online_curves.png")
     plt.close(fig)
     abl = p["ablation_tasks"]
+    if not abl:
+        return
     fig, axes = plt.subplots(2, len(abl), figsize=(4 * len(abl), 6), squeeze=False,
                              layout="constrained")
     for j, t in enumerate(abl):
