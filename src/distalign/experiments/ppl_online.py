@@ -225,9 +225,8 @@ def _summarise(p: dict, cells: list, res: dict, seeds: list, preset: str) -> dic
             "std_curve": succ.std(0).tolist(), "best_of_mean": float(mean.max()),
             "final_mean": float(succ[:, -1].mean()), "final_std": float(succ[:, -1].std()),
             "feedback": int(runs[0]["feedback"][-1]) if runs[0]["feedback"].size else 0,
-            "heldout_accuracy_last": float(np.nanmean([
-                np.nanmean(r["heldout_accuracy"][-5:]) if r["heldout_accuracy"].size else np.nan
-                for r in runs])),
+            "heldout_accuracy_last": _nanmean([_nanmean(r["heldout_accuracy"][-5:])
+                                               for r in runs]),
             "seconds_mean": float(np.mean([float(r["seconds"]) for r in runs])),
             "env_steps_per_second": float(np.mean([float(r["env_steps"]) / float(r["seconds"])
                                                    for r in runs])),
@@ -257,6 +256,13 @@ def _summarise(p: dict, cells: list, res: dict, seeds: list, preset: str) -> dic
     out["table_md"] = _table(out, p)
     out["_rows"] = rows
     return out
+
+
+def _nanmean(x) -> float:
+    """Mean of the finite entries; NaN (without a warning) when there are none."""
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else float("nan")
 
 
 def _fmt(c: dict) -> str:
