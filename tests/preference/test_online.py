@@ -23,28 +23,29 @@ from distalign.preference.teacher import TeacherConfig
 def test_choose_recent_keeps_the_top_ranked_of_all_when_oversampling_covers_the_pool():
     scores = np.array([0.3, 2.0, -1.0, 5.0, 0.0, 1.0])
     rng = np.random.default_rng(0)
-    np.testing.assert_array_equal(choose_recent(scores, 2, 3, "top", rng), [3, 1])
-    np.testing.assert_array_equal(choose_recent(scores, 2, 3, "bottom", rng), [2, 4])
+    # scores are PPL scores: the highest regret is the lowest score
+    np.testing.assert_array_equal(choose_recent(scores, 2, 3, "high-regret", rng), [2, 4])
+    np.testing.assert_array_equal(choose_recent(scores, 2, 3, "low-regret", rng), [3, 1])
 
 
 def test_choose_recent_oversamples_three_times_then_ranks():
     """With K = 300 windows and n = 10, the kept ones are the best 10 of a random 30: their
     mean rank is that of the top third of a uniform draw, far above uniform selection."""
-    scores = np.arange(300.0)
+    scores = -np.arange(300.0)  # regret = rank
     ranks_top, ranks_none = [], []
     for seed in range(50):
-        ranks_top.append(scores[choose_recent(scores, 10, 3, "top",
-                                              np.random.default_rng(seed))].mean())
-        ranks_none.append(scores[choose_recent(scores, 10, 3, "none",
+        ranks_top.append(-scores[choose_recent(scores, 10, 3, "high-regret",
                                                np.random.default_rng(seed))].mean())
-        keep = choose_recent(scores, 10, 3, "top", np.random.default_rng(seed))
+        ranks_none.append(-scores[choose_recent(scores, 10, 3, "none",
+                                                np.random.default_rng(seed))].mean())
+        keep = choose_recent(scores, 10, 3, "high-regret", np.random.default_rng(seed))
         assert len(set(keep.tolist())) == 10
     # E[mean of top 10 of 30 uniform ranks] ~ 0.84 * 300; uniform ~ 150
     assert np.mean(ranks_top) > 230 and abs(np.mean(ranks_none) - 150) < 25
 
 
 def test_choose_recent_with_few_windows_uses_all_then_repeats():
-    keep = choose_recent(np.arange(3.0), 5, 3, "top", np.random.default_rng(0))
+    keep = choose_recent(np.arange(3.0), 5, 3, "high-regret", np.random.default_rng(0))
     assert len(keep) == 5 and set(keep[:3].tolist()) == {0, 1, 2}
     assert len(set(choose_other(10, 4, np.random.default_rng(0)).tolist())) == 4
 

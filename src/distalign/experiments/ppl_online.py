@@ -31,6 +31,7 @@ Presets: ``smoke`` (seconds, one task, tiny networks, reward scorer; tests), ``q
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -104,7 +105,9 @@ def _configs(task: str, method: str, p: dict, budget: int, lookahead: int | None
 
 
 def train_job(task: str, method: str, seed: int, budget: int, lookahead: int | None, p: dict,
-              checkpoint: str) -> dict[str, np.ndarray]:
+              checkpoint: str, resolved: dict | None = None) -> dict[str, np.ndarray]:
+    """One run. ``resolved`` is the full learner config, recorded so that a run's identity
+    (its part's digest) changes when a library default does, not only when the preset does."""
     import torch
 
     from distalign.experiments.ppl_metaworld import evaluate_success
@@ -185,6 +188,8 @@ def run_ppl_online(preset: str, out: Path, quiet: bool = False, workers: int | N
             kw = dict(task=task, method=method, seed=seed, budget=budget, lookahead=lookahead,
                       p={k: v for k, v in p.items() if k not in ("tasks", "seeds",
                                                                   "ablation_tasks")})
+            kw["resolved"] = dataclasses.asdict(_configs(task, method, kw["p"], budget,
+                                                         lookahead))
             digest = hashlib.sha256(json.dumps(kw, sort_keys=True).encode()).hexdigest()[:10]
             key = f"{task}__{method}__q{factor:g}__L{lookahead}__s{seed}"
             kw["checkpoint"] = str(out / "checkpoints" / f"{key}_{digest}.pt")

@@ -6,12 +6,13 @@ rolled it out. PPL's policy labels then cost nothing. The loop repeats three pha
 1. **Rollouts.** ``rollout_steps`` environment steps (1,000 in Table C.2, four 250-step
    episodes) with actions sampled from the current Gaussian actor N(mu_psi(s), e^{-1} I) and
    no other exploration. Each step stores the actor's mean at that state, which is the exact
-   policy label, and the actor's parameters are kept for the last ``history`` phases (the
-   "stored actor parameters at rollout time"; the label means are what the KL needs).
-2. **Queries.** The most recent policy is compared with one drawn uniformly from the last
-   ``history`` = 25 policies. The recent policy's candidate segments are over-sampled 3x and
-   ranked by their PPL score (negative regret) under the current policy; the top
-   ``queries`` are kept. The other policy's segments are drawn uniformly. The teacher
+   policy label, and the actor's parameters are kept for the recent phase and the
+   ``history`` before it (the "stored actor parameters at rollout time"; the label means are
+   what the KL needs).
+2. **Queries.** The most recent policy is compared with one drawn uniformly from the
+   ``history`` = 25 policies before it. The recent policy's candidate segments are
+   over-sampled 3x and ranked by their regret under the current policy; ``queries`` of them
+   are kept (see "Ranking" below). The other policy's segments are drawn uniformly. The teacher
    (:mod:`distalign.preference.teacher`, on the oracle scores) labels each pair.
 3. **Update.** ``epochs`` passes of minibatch Adam over *all* queries collected so far, with
    the PPL loss at lambda = 1 (no asymmetric regulariser online, Table C.2), alpha = 0.1 and
@@ -25,11 +26,15 @@ Choices where the text is silent or ambiguous (each a config field):
   ends. The recent policy's over-sampling draws ``min(3 n, pool)`` windows: with
   button-press's budget (20 queries per phase) the pool of 28 caps it below 3x.
 * **Ranking.** "Ranked based on their regret scores relative to the current policy; the
-  top-ranked are retained" is read as the highest PPL score, i.e. the lowest regret
-  ``-S = -alpha sum_t [log pi_psi(a_t|s_t) - lookahead KL]`` (``rank="top"``). Right after the
-  rollouts the current policy *is* the recent one, so the KL terms vanish and the ranking is by
-  the likelihood of the taken actions. ``rank="bottom"`` keeps the highest-regret segments
-  and ``rank="none"`` skips the ranking.
+  top-ranked segments are retained" does not say which end is the top. The regret of a
+  segment under the current policy is -S = -alpha sum_t [log pi_psi(a_t|s_t) - lookahead KL]
+  (the negative of its PPL score). We keep the highest-regret segments
+  (``rank="high-regret"``, the issue's reading "ranked highest by regret"): right after the
+  rollouts the current policy *is* the recent one, the KL terms vanish, and these are the
+  segments whose actions the policy found least likely, i.e. its largest exploratory
+  deviations, which carry the most information about which deviation is better.
+  ``rank="low-regret"`` keeps the other end (the highest PPL scores) and ``"none"`` skips the
+  ranking.
 * **First phase.** With no earlier policy, phase 0 compares the recent policy with itself.
 * **Look-ahead L.** Table C.2 gives none; Fig. C.13 ablates L in {5, 10, 20}. The default
   is 10.
@@ -58,7 +63,7 @@ from distalign.preference import losses as L
 from distalign.preference.gaussian import GaussianPolicy
 from distalign.preference.teacher import TeacherConfig, teacher_answers
 
-RANKS = ("top", "bottom", "none")
+RANKS = ("high-regret", "low-regret", "none")
 
 
 @dataclass(frozen=True)
@@ -78,7 +83,7 @@ class OnlinePPLConfig:
     max_feedback: int = 10_000
     history: int = 25
     oversample: int = 3
-    rank: str = "top"
+    rank: str = "high-regret"
     epochs: int = 5
     batch: int = 64
     total_steps: int = 1_000_000
@@ -137,15 +142,17 @@ def ppl_scores(policy: GaussianPolicy, obs: torch.Tensor, act: torch.Tensor,
 def choose_recent(scores: np.ndarray, n: int, oversample: int, rank: str,
                   rng: np.random.Generator) -> np.ndarray:
     """App. C.4.5's selection among the recent policy's K windows: draw ``min(oversample n, K)``
-    without replacement, rank them by ``scores`` (higher = less regret) and keep ``n``
-    (``rank="top"``: the highest; ``"bottom"``: the lowest; ``"none"``: as drawn). With fewer
-    than ``n`` windows every window is used and the rest is drawn with replacement."""
+    without replacement, rank them by regret = -``scores`` (``scores`` are PPL scores, higher
+    = less regret) and keep ``n`` (``rank="high-regret"``: the highest regret;
+    ``"low-regret"``: the lowest; ``"none"``: as drawn). With fewer than ``n`` windows every
+    window is used and the rest is drawn with replacement."""
     K = len(scores)
     require(K >= 1 and n >= 1, "need at least one window and one query")
     draw = rng.choice(K, size=min(oversample * n, K), replace=False)
     if rank != "none":
-        order = np.argsort(-np.asarray(scores)[draw], kind="stable")
-        draw = draw[order if rank == "top" else order[::-1]]
+        regret = -np.asarray(scores, dtype=np.float64)[draw]
+        order = np.argsort(-regret if rank == "high-regret" else regret, kind="stable")
+        draw = draw[order]
     keep = draw[:n]
     if len(keep) < n:
         keep = np.concatenate([keep, rng.choice(K, size=n - len(keep), replace=True)])
@@ -238,7 +245,7 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
     Returns ``env_steps``, ``eval_steps``, ``feedback`` (queries asked by each evaluation),
     ``heldout_accuracy`` (per phase: accuracy of the policy's PPL logits on that phase's new
     queries *before* it trains on them), ``seconds``, ``n_parameters``, and the objects
-    ``policy``, ``store`` (every answered query) and ``bank`` (the last ``history`` phases:
+    ``policy``, ``store`` (every answered query) and ``bank`` (the last ``history`` + 1 phases:
     their windows and the actor parameters that rolled them out).
     """
     from distalign.envs.metaworld import ExpertPolicy, make_env, record_episode
@@ -252,7 +259,7 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
     policy = GaussianPolicy(obs_dim, 4, cfg.hidden, cfg.log_std)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     store = QueryStore()
-    bank: deque = deque(maxlen=cfg.history)
+    bank: deque = deque(maxlen=cfg.history + 1)  # the recent phase and `history` before it
     st = {"step": 0, "feedback": 0, "eval_steps": [], "feedback_at_eval": [],
           "heldout_accuracy": [], "train_success": [], "seconds": 0.0}
     if checkpoint is not None and Path(checkpoint).exists():
@@ -275,7 +282,7 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
         windows = _cat([_windows(e, cfg.segment) for e in eps])
         snapshot = {k: v.detach().clone() for k, v in policy.state_dict().items()}
         bank.append({"windows": windows, "actor": snapshot})
-        # (ii) queries: recent policy vs one of the last `history`, teacher labels
+        # (ii) queries: recent policy vs one of the `history` before it, teacher labels
         n = min(cfg.queries, cfg.max_feedback - st["feedback"])
         if n > 0:
             other = bank[int(rng.integers(len(bank) - 1))] if len(bank) > 1 else bank[-1]
