@@ -25,7 +25,7 @@ over the number of queries (Fig. C.12, PPL) and the look-ahead L (Fig. C.13, L i
 20}). Each run is a resumable job, and long runs checkpoint into ``OUT/checkpoints/``.
 
 Presets: ``smoke`` (seconds, one task, tiny networks, reward scorer; tests), ``quick``
-(the five tasks, 2 seeds, 30k steps, ablations on button-press), ``paper``
+(button-press and drawer-open, 2 seeds, 30k steps, ablations on button-press), ``paper``
 (five tasks, 5 seeds, 1M steps, both ablations on every task; needs a GPU or days of CPU).
 """
 
@@ -62,7 +62,7 @@ PRESETS = {
                          "reward_hidden": 32, "reward_depth": 2, "reset_update": 10},
               "ablation_tasks": ["button-press"], "query_factors": [0.5, 2.0],
               "lookaheads": [2], "smoke_budget": 400},
-    "quick": {"tasks": list(TASKS), "seeds": 2, "total_steps": 30_000,
+    "quick": {"tasks": ["button-press", "drawer-open"], "seeds": 2, "total_steps": 30_000,
               "eval_every": 5_000, "eval_episodes": 10, "scorer": "advantage",
               "budget_scale": 1.0, "ppl": {}, "pebble": {},
               "ablation_tasks": ["button-press"], "query_factors": [0.5, 2.0],
