@@ -25,7 +25,9 @@ over the number of queries (Fig. C.12, PPL) and the look-ahead L (Fig. C.13, L i
 20}). Each run is a resumable job, and long runs checkpoint into ``OUT/checkpoints/``.
 
 Presets: ``smoke`` (seconds, one task, tiny networks, reward scorer; tests), ``quick``
-(button-press and drawer-open, 2 seeds, 30k steps, ablations on button-press), ``paper``
+(button-press and drawer-open, 2 seeds, 30k steps, ablations on button-press; PEBBLE
+costs about 20 min per 30k-step run on one core here, so the five tasks would take about
+2.5 h on 2 cores), ``paper``
 (five tasks, 5 seeds, 1M steps, both ablations on every task; needs a GPU or days of CPU).
 """
 
