@@ -37,6 +37,27 @@ def write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+def save_torch(path: Path, obj) -> None:
+    """``torch.save`` streamed to a temporary sibling, then renamed over ``path``: a large
+    checkpoint (a PEBBLE replay is ~0.5 GB) is never held twice in memory, and an interrupted
+    write never leaves a truncated file. Load it back with ``weights_only=True``."""
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 def _jsonable(x):
     if isinstance(x, Mapping):
         return {str(k): _jsonable(v) for k, v in x.items()}

@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import pickle
 import time
 from collections import deque
@@ -59,6 +58,7 @@ import numpy as np
 import torch
 
 from distalign.errors import require
+from distalign.io import save_torch
 from distalign.preference import losses as L
 from distalign.preference.gaussian import GaussianPolicy
 from distalign.preference.teacher import TeacherConfig, teacher_answers
@@ -166,25 +166,50 @@ def choose_other(K: int, n: int, rng: np.random.Generator) -> np.ndarray:
 
 class QueryStore:
     """All answered queries so far: both segments' obs, actions, policy-label means and the
-    teacher's label y = P(first preferred). Grows by whole phases (arrays are concatenated)."""
+    teacher's label y = P(first preferred). Arrays grow by doubling (amortised O(1) per
+    query), so a 1M-step run does not copy the whole store at every phase."""
 
     KEYS = ("obs", "actions", "label_mean")
 
     def __init__(self) -> None:
-        self.data: dict[str, np.ndarray] = {}
+        self._buf: dict[str, np.ndarray] = {}
+        self._n = 0
 
     def __len__(self) -> int:
-        return 0 if not self.data else len(self.data["label"])
+        return self._n
+
+    @property
+    def data(self) -> dict[str, np.ndarray]:
+        """The stored queries (views of the first ``len(self)`` rows)."""
+        return {k: v[:self._n] for k, v in self._buf.items()}
+
+    @data.setter
+    def data(self, arrays: dict[str, np.ndarray]) -> None:
+        self._buf = {k: np.array(v) for k, v in arrays.items()}
+        self._n = len(self._buf["label"]) if self._buf else 0
 
     def add(self, first: dict[str, np.ndarray], second: dict[str, np.ndarray],
             label: np.ndarray) -> None:
         new = {k: np.stack([first[k], second[k]], axis=1) for k in self.KEYS}
         new["label"] = np.asarray(label, np.float32)
+        m = len(new["label"])
+        if not self._buf:
+            self._buf = {k: np.empty((max(m, 1) * 2,) + v.shape[1:], v.dtype)
+                         for k, v in new.items()}
+        need = self._n + m
+        if need > len(self._buf["label"]):
+            size = max(need, 2 * len(self._buf["label"]))
+            for k, v in self._buf.items():
+                grown = np.empty((size,) + v.shape[1:], v.dtype)
+                grown[:self._n] = v[:self._n]
+                self._buf[k] = grown
         for k, v in new.items():
-            self.data[k] = v if k not in self.data else np.concatenate([self.data[k], v])
+            self._buf[k][self._n:need] = v
+        self._n = need
 
     def tensors(self, idx: np.ndarray | slice) -> dict[str, torch.Tensor]:
-        return {k: torch.from_numpy(np.ascontiguousarray(v[idx])) for k, v in self.data.items()}
+        return {k: torch.from_numpy(np.ascontiguousarray(v[:self._n][idx]))
+                for k, v in self._buf.items()}
 
 
 def pair_logits(policy: GaussianPolicy, batch: dict[str, torch.Tensor], cfg: OnlinePPLConfig
@@ -343,10 +368,7 @@ def _save(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,
         "st": st, "rng": rng.bit_generator.state,
         "env_rng": env.unwrapped.np_random.bit_generator.state,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    save_torch(path, state)
 
 
 def _load(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,

@@ -92,7 +92,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 import time
 from collections import deque
 from collections.abc import Callable
@@ -115,6 +114,7 @@ from distalign.envs.metaworld import (
     resolve_task,
 )
 from distalign.errors import require
+from distalign.io import save_torch
 from distalign.preference.losses import preference_loss
 from distalign.preference.teacher import TeacherConfig, teacher_answers
 
@@ -1056,20 +1056,6 @@ class Pebble:
             torch.cuda.set_rng_state(state["cuda_rng"], self.device)
 
 
-def _save_atomic(state: dict[str, Any], path: Path) -> None:
-    """torch.save to a temporary file in ``path``'s directory, then os.replace (atomic)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def train_pebble(task: str, cfg: PebbleConfig, teacher_cfg: TeacherConfig, seed: int,
                  on_eval: Callable[[int, DeterministicPolicy], Any] | None = None,
                  checkpoint: str | os.PathLike | None = None,
@@ -1118,6 +1104,6 @@ def train_pebble(task: str, cfg: PebbleConfig, teacher_cfg: TeacherConfig, seed:
         if path is not None and (run.step % cfg.checkpoint_every == 0
                                  or run.step == cfg.total_steps):
             run.seconds = elapsed()
-            _save_atomic(run.state_dict(), path)
+            save_torch(path, run.state_dict())
     run.seconds = elapsed()
     return run.results()
