@@ -350,3 +350,14 @@ def test_human_normalized() -> None:
         human_normalized("Defender", 0.0)  # an Atari-57 game outside Table A.2
     with pytest.raises(UserError, match="finite"):
         human_normalized("Pong", float("nan"))
+
+
+def test_missing_ale_py_names_the_extra(monkeypatch):
+    import sys
+
+    from distalign.envs import atari
+
+    monkeypatch.setattr(atari, "_ROMS", None)  # force the ROM table to be rebuilt
+    monkeypatch.setitem(sys.modules, "ale_py", None)  # `import ale_py` now raises
+    with pytest.raises(UserError, match=r"Atari needs ale-py: pip install 'distalign\[atari\]'"):
+        atari.canonical_game("Pong")

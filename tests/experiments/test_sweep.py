@@ -39,7 +39,9 @@ TABLE_A1 = {"algos": ["qrdqn", "pqr", "dltv"], "envs": ["LunarLander-v3"], "seed
 # Tiny real sweep: 300 steps < start_steps, so each trial is ~0.1 s of work after imports.
 NCHAIN = {"algos": ["qrdqn", "pqr", "dltv"], "envs": ["nchain"], "seeds": [0, 1], "steps": 300,
           "preset": "nchain", "train_args": {"eval_episodes": 2},
-          "grid": {"dltv": {"c": [-1]}}}  # c < 0: train refuses, so the dltv trials fail
+          # a valid config that does not fit the environment: only running the trial can
+          # tell, so the dltv trials fail at run time while the grid itself is valid
+          "grid": {"dltv": {"torso": ["nature"]}}}
 SAFE = re.compile(r"^[A-Za-z0-9._=+-]+$")
 
 
@@ -92,9 +94,19 @@ def test_ids_are_stable_unique_readable_and_file_name_safe(tmp_path):
     assert [t.id for t in expand(faster)] == [t.id for t in expand(Grid.from_dict(TABLE_A1))]
 
 
+def test_a_negative_value_stays_a_value(tmp_path, monkeypatch):
+    # No AgentConfig field admits a negative value today (the grid refuses c = -1), but the
+    # argv writer must never let one be read as an option: "--c=-1", not "--c -1".
+    monkeypatch.setattr(Grid, "_check_resolvable", lambda self: None)
+    grid = Grid.from_dict({**TABLE_A1, "algos": ["qrdqn"], "grid": {"qrdqn": {"c": [-1]}}})
+    qr = expand(grid, tmp_path)[0]
+    assert "--c=-1" in qr.argv
+    assert build_parser().parse_args(qr.argv).cfg_c == -1
+
+
 def test_argv_is_a_valid_train_command(tmp_path):
     grid = Grid.from_dict({**TABLE_A1, "grid": {**TABLE_A1["grid"],
-                                                "qrdqn": {"hidden": [[32, 32]], "c": [-1]}},
+                                                "qrdqn": {"hidden": [[32, 32]], "c": [5]}},
                            "train_args": {**TABLE_A1["train_args"],
                                           "env_args": {"right_modes": [8, 10]}}})
     parser = build_parser()
@@ -113,7 +125,7 @@ def test_argv_is_a_valid_train_command(tmp_path):
                  if k.startswith("cfg_") and v is not None}
         assert given == {**t.hyperparameters, "device": "cuda"}
     qr = expand(grid, tmp_path)[0]
-    assert "--c=-1" in qr.argv and "--device" not in qr.argv  # a negative value stays a value
+    assert "--device" not in qr.argv
     assert qr.hyperparameters["hidden"] == (32, 32) and "hidden=32x32" in qr.id
     pqr = next(t for t in expand(grid, tmp_path) if t.algo == "pqr")
     i = pqr.argv.index("--delta0")
@@ -166,6 +178,16 @@ def _with(**changes):
     (_with(grid={"pdltv": {"c": [1]}}), "grid key 'pdltv' is neither '*' nor one of algos"),
     (_with(grid={"nope": {"c": [1]}}), "grid key 'nope'"),
     (_with(grid={"pqr": [1]}), "grid.pqr must be an object"),
+    # names and ranges are checked before any trial starts, not by each failing trial
+    (_with(envs=["LunarLander-v3", "atari:Pongg:noops"]), "envs: unknown Atari game 'Pongg'"),
+    (_with(envs=["atari:Pong:sticki"]), "envs: unknown Atari protocol 'sticki'"),
+    (_with(envs=["atari:Pong"]), "envs: Atari needs an explicit protocol"),
+    (_with(envs=["minatar:brekout"]), "envs: unknown MinAtar game 'brekout'"),
+    (_with(envs=["LunarLander-v2"]), "envs: LunarLander-v2 is called LunarLander-v3"),
+    (_with(envs=["NoSuchEnv-v0"]), "envs: unknown environment 'NoSuchEnv-v0'"),
+    (_with(grid={"pqr": {"beta": [0.05, -1]}}),
+     "grid: pqr with beta=-1.0 (preset lunarlander): beta must be > 0"),
+    (_with(grid={"*": {"lr": [0.0]}}), "grid: qrdqn with lr=0.0 (preset lunarlander)"),
     ([1, 2], "must be a JSON object"),
 ])
 def test_bad_grids_are_one_line_user_errors(spec, fragment, tmp_path):
@@ -265,7 +287,7 @@ def test_sweep_collects_every_trial(swept):
     mean = sum(vals) / 2
     std = math.sqrt(sum((v - mean) ** 2 for v in vals))
     assert f"| qrdqn | nchain | - | 2/2 | {mean:.2f} ± {std:.2f} |" in table
-    assert "| dltv | nchain | c=-1 | 0/2 | - | - |" in table
+    assert "| dltv | nchain | torso=nature | 0/2 | - | - |" in table
 
 
 def test_a_failing_trial_is_reported_and_the_others_finish(swept):
@@ -273,7 +295,8 @@ def test_a_failing_trial_is_reported_and_the_others_finish(swept):
     failed = {f["trial"]: f for f in res["failed"]}
     assert {res_id.split("_")[0] for res_id in failed} == {"dltv"} and len(failed) == 2
     for f in failed.values():
-        assert f["exit_code"] == 2 and f["error"] == "c must be >= 0, got -1.0"
+        assert f["exit_code"] == 2
+        assert f["error"] == "the nature torso needs (C, H, W) observations, got shape (5,)"
         assert f["error"] in res["table_md"]
     rows = {r["trial"]: r for r in res["rows"]}
     assert all(rows[i]["status"] == "failed" and rows[i]["exit_code"] == 2 for i in failed)

@@ -170,7 +170,10 @@ def _key(name: str) -> str:
 
 
 def _rom_table() -> dict[str, str]:
-    from ale_py import roms
+    try:
+        from ale_py import roms
+    except ImportError:
+        raise UserError("Atari needs ale-py: pip install 'distalign[atari]'") from None
 
     table = {}
     for rom in roms.get_all_rom_ids():
@@ -274,8 +277,8 @@ def _require_opencv() -> None:
     try:
         import cv2  # noqa: F401
     except ImportError:
-        raise UserError("Atari preprocessing needs OpenCV: pip install opencv-python-headless"
-                        ) from None
+        raise UserError("Atari preprocessing needs OpenCV: pip install 'distalign[atari]' "
+                        "(or opencv-python-headless)") from None
 
 
 def _build(rom: str, proto: AtariProtocol, mode: str) -> gym.Env:

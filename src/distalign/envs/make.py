@@ -62,10 +62,46 @@ def default_preset(env_id: str) -> str:
     return "nchain"
 
 
+def check_env_id(env_id: str) -> str:
+    """``env_id`` unchanged if it names an environment this module can build, else one
+    UserError saying why. Only the name is checked, nothing is built, so a sweep can refuse
+    a misspelt game of a 495-trial grid before any trial starts (``distalign sweep
+    --dry-run``) instead of in every trial."""
+    require(isinstance(env_id, str) and env_id != "",
+            f"an environment name must be a non-empty string, got {env_id!r}")
+    if env_id in NCHAIN_NAMES or env_id in LUNAR_NAMES:
+        return env_id
+    if env_id.startswith("minatar:"):
+        from distalign.envs.minatar import _check_game
+
+        _check_game(env_id.split(":", 1)[1])
+        return env_id
+    if env_id.startswith("atari:"):
+        parts = env_id.split(":")
+        require(len(parts) == 3 and parts[2] != "",
+                f"Atari needs an explicit protocol: atari:<Game>:noops or atari:<Game>:sticky, "
+                f"got {env_id!r}")
+        from distalign.envs.atari import PROTOCOLS, canonical_game
+
+        canonical_game(parts[1])
+        require(parts[2] in PROTOCOLS, f"unknown Atari protocol {parts[2]!r} in {env_id!r}; "
+                                       f"known: {', '.join(sorted(PROTOCOLS))}")
+        return env_id
+    if env_id == "LunarLander-v2":
+        raise UserError("LunarLander-v2 is called LunarLander-v3 in gymnasium 1.x (same task); "
+                        "use --env LunarLander-v3")
+    if env_id not in gym.registry:
+        raise UserError(f"unknown environment {env_id!r}: not nchain, LunarLander-v3, "
+                        "minatar:<game>, atari:<Game>:<protocol> or a registered gymnasium id "
+                        "(see gymnasium.pprint_registry())")
+    return env_id
+
+
 def make_run_envs(env_id: str, seeds: Sequence[int], env_kwargs: Sequence[dict] | None = None,
                   mode: str = "train") -> gym.vector.VectorEnv:
     """R sub-environments, sub-env r configured by ``env_kwargs[r]`` and seeded by ``seeds[r]``."""
     require(mode in MODES, f"mode must be one of {MODES}, got {mode!r}")
+    check_env_id(env_id)
     n = len(seeds)
     kwargs = list(env_kwargs) if env_kwargs is not None else [{} for _ in range(n)]
     if len(kwargs) != n:
@@ -85,24 +121,14 @@ def make_run_envs(env_id: str, seeds: Sequence[int], env_kwargs: Sequence[dict] 
         return make_minatar_vector(env_id.split(":", 1)[1], list(seeds), **kwargs[0])
     if env_id.startswith("atari:"):
         parts = env_id.split(":")
-        require(len(parts) == 3 and parts[2] != "",
-                f"Atari needs an explicit protocol: atari:<Game>:noops or atari:<Game>:sticky, "
-                f"got {env_id!r}")
         from distalign.envs.atari import make_atari_vector
 
         _same_kwargs(env_id, kwargs)
         return make_atari_vector(parts[1], parts[2], list(seeds), mode=mode, **kwargs[0])
-    if env_id == "LunarLander-v2":
-        raise UserError("LunarLander-v2 is called LunarLander-v3 in gymnasium 1.x (same task); "
-                        "use --env LunarLander-v3")
     if env_id in LUNAR_NAMES:
         _require_box2d()
         env_id = "LunarLander-v3"
         kwargs = [{**LUNAR_PROTOCOL, **kw} for kw in kwargs]
-    if env_id not in gym.registry:
-        raise UserError(f"unknown environment {env_id!r}: not nchain, LunarLander-v3, "
-                        "minatar:<game>, atari:<Game>:<protocol> or a registered gymnasium id "
-                        "(see gymnasium.pprint_registry())")
 
     def factory(kw):
         return lambda: gym.make(env_id, **kw)

@@ -147,6 +147,33 @@ class Grid:
         object.__setattr__(self, "seeds", tuple(self.seeds))
         object.__setattr__(self, "train_args", self._check_train_args(self.train_args))
         object.__setattr__(self, "grid", self._check_grid(self.grid, algos))
+        self._check_resolvable()
+
+    def _check_resolvable(self) -> None:
+        """Every environment name and every (algorithm, preset, setting) AgentConfig must be
+        valid now: a typo in a 495-trial grid is one error before anything starts (and in
+        ``--dry-run``), not 495 failed trials."""
+        from distalign.distributional.config import PRESETS, AgentConfig
+        from distalign.envs.make import check_env_id, default_preset
+
+        for env in self.envs:
+            try:
+                check_env_id(env)
+            except UserError as e:
+                raise UserError(f"envs: {e}") from None
+        presets = sorted({self.preset or default_preset(e) for e in self.envs})
+        for algo in self.algos:
+            axes = self.hyperparameters(algo)
+            names = sorted(axes)
+            for combo in itertools.product(*(axes[n] for n in names)):
+                hp = dict(zip(names, combo, strict=True))
+                for preset in presets:
+                    try:
+                        AgentConfig(algo=algo, **{**PRESETS[preset], **hp})
+                    except UserError as e:
+                        setting = ", ".join(f"{n}={v!r}" for n, v in hp.items()) or "defaults"
+                        raise UserError(f"grid: {algo} with {setting} (preset {preset}): {e}"
+                                        ) from None
 
     @staticmethod
     def _check_train_args(ta: Any) -> dict[str, Any]:
