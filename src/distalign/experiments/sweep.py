@@ -163,10 +163,7 @@ class Grid:
                 raise UserError(f"envs: {e}") from None
         presets = sorted({self.preset or default_preset(e) for e in self.envs})
         for algo in self.algos:
-            axes = self.hyperparameters(algo)
-            names = sorted(axes)
-            for combo in itertools.product(*(axes[n] for n in names)):
-                hp = dict(zip(names, combo, strict=True))
+            for hp in self.settings(algo):
                 for preset in presets:
                     try:
                         AgentConfig(algo=algo, **{**PRESETS[preset], **hp})
@@ -247,6 +244,13 @@ class Grid:
     def hyperparameters(self, algo: str) -> dict[str, tuple]:
         """The axes crossed for ``algo``: ``"*"`` then its own entry (which wins)."""
         return {**self.grid.get("*", {}), **self.grid.get(algo, {})}
+
+    def settings(self, algo: str) -> list[dict[str, Any]]:
+        """Every point of ``algo``'s axes crossed, fields in sorted order (``{}`` if none)."""
+        axes = self.hyperparameters(algo)
+        names = sorted(axes)
+        return [dict(zip(names, combo, strict=True))
+                for combo in itertools.product(*(axes[n] for n in names))]
 
 
 def load_grid(path: str | Path) -> Grid:
@@ -333,11 +337,8 @@ def expand(grid: Grid, out: str | Path = ".", device: str | None = None) -> list
     env_args = ta.get("env_args", {})
     trials: list[Trial] = []
     for algo in grid.algos:
-        axes = grid.hyperparameters(algo)
-        names = sorted(axes)
         for env in grid.envs:
-            for combo in itertools.product(*(axes[n] for n in names)):
-                hp = dict(zip(names, combo, strict=True))
+            for hp in grid.settings(algo):
                 for seed in grid.seeds:
                     key = {"algo": algo, "env": env, "seed": seed, "steps": grid.steps,
                            "preset": grid.preset or "nchain",
