@@ -12,22 +12,24 @@ import json
 import os
 import subprocess
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from distalign import __version__
 
 
-def write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary sibling, fsync, then rename over ``path``."""
+def _write_atomically(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """Run ``write`` on a temporary sibling of ``path``, fsync, then rename over ``path``: an
+    interrupted write never leaves a truncated file, and nothing is held in memory twice."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -35,27 +37,19 @@ def write_bytes(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    _write_atomically(path, lambda f: f.write(data))
 
 
 def save_torch(path: Path, obj) -> None:
-    """``torch.save`` streamed to a temporary sibling, then renamed over ``path``: a large
-    checkpoint (a PEBBLE replay is ~0.5 GB) is never held twice in memory, and an interrupted
-    write never leaves a truncated file. Load it back with ``weights_only=True``."""
+    """``torch.save`` streamed to ``path`` atomically: a large checkpoint (a PEBBLE replay is
+    ~0.5 GB) is never serialised into memory first. Load it back with ``weights_only=True``."""
     import torch
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _write_atomically(path, lambda f: torch.save(obj, f))
 
 
 def _jsonable(x):

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from distalign.cli import build_parser
-from distalign.envs.atari import GAMES_55, _rom_id
+from distalign.envs.atari import GAMES_55
 from distalign.experiments.sweep import expand, load_grid
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "sweeps"
@@ -40,12 +40,11 @@ def test_example_expands_to_valid_train_commands(name, tmp_path):
 
 @pytest.mark.parametrize("protocol", ["noops", "sticky"])
 def test_atari_examples_are_the_55_games_at_50m_frames(protocol):
+    # load_grid has already resolved every game to an ale-py ROM (envs.make.check_env_id)
     grid = load_grid(EXAMPLES / f"atari55_{protocol}.json")
     games = [e.split(":")[1] for e in grid.envs]
     assert sorted(games) == sorted(GAMES_55)
     assert all(e.split(":")[2] == protocol for e in grid.envs)
-    for g in games:
-        _rom_id(g)  # ale-py ships the ROM
     assert grid.steps * 4 == 50_000_000  # agent steps x frame skip 4
     # 12.5M steps do not fit a cluster job's lifetime: trials must checkpoint (without the
     # 8 GB replay) so a preempted trial resumes
