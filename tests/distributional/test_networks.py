@@ -104,12 +104,22 @@ def test_mlp_input_is_flattened():
 
 
 # ---------------------------------------------------------------------------------------------
-# batched runs are independent and exact
+# batched runs are independent (exactly) and match single runs (to float rounding)
 # ---------------------------------------------------------------------------------------------
 
 
+def _assert_float_close(got, want, what):
+    """float32 results of a batch of R runs against an R = 1 network: the same per-run
+    arithmetic, but baddbmm/conv over other shapes may take another kernel or thread split
+    (oneDNN and MKL choose by CPU ISA and shape), so only reassociation-level agreement is
+    promised. 1e-5 of the tensor's scale covers that (seen up to 3e-7 with AVX-512, AVX2 and
+    2 threads); a run reading another run's weights or inputs would be off by O(1)."""
+    scale = max(float(want.detach().abs().max()), 1e-30)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * scale, msg=what)
+
+
 @pytest.mark.parametrize(("torso", "head"), COMBOS)
-def test_run_r_equals_a_single_run_exactly(torso, head):
+def test_run_r_equals_a_single_run(torso, head):
     seeds = [11, 12, 13]
     batched = _net(torso, head, seeds)
     x, taus = _inputs(torso, 3)
@@ -120,10 +130,38 @@ def test_run_r_equals_a_single_run_exactly(torso, head):
         y1 = _call(single, x[r:r + 1], taus[r:r + 1])
         # per-run losses add up, so run r's gradient is that of its own loss alone
         _loss(y1).backward()
-        assert torch.equal(y[r:r + 1], y1)
+        _assert_float_close(y[r:r + 1], y1, lambda m, r=r: f"output of run {r}: {m}")
         for (name, pb), ps in zip(batched.named_parameters(), single.parameters(), strict=True):
+            # the initial weights are one generator stream per seed, copied: exact
             assert torch.equal(pb[r:r + 1], ps), name
-            assert torch.equal(pb.grad[r:r + 1], ps.grad), name
+            _assert_float_close(pb.grad[r:r + 1], ps.grad,
+                                lambda m, r=r, name=name: f"grad {name} of run {r}: {m}")
+
+
+@pytest.mark.parametrize(("torso", "head"), COMBOS)
+def test_runs_in_a_batch_do_not_mix_exactly(torso, head):
+    """Run independence, bit for bit: new inputs, levels and weights for runs 1 and 2 leave
+    run 0's outputs and gradients unchanged. Exact because both passes run the same ops on
+    the same shapes (only values differ), so every kernel choice is the same."""
+    def outputs_and_grads(x, taus, shift):
+        net = _net(torso, head, [11, 12, 13])
+        with torch.no_grad():
+            for p in net.parameters():
+                p[1:].add_(shift * (torch.rand(p[1:].shape, generator=g) - 0.5))
+        y = _call(net, x, taus)
+        _loss(y).backward()
+        return y, [(name, p.grad) for name, p in net.named_parameters()]
+
+    g = torch.Generator().manual_seed(7)
+    x, taus = _inputs(torso, 3)
+    y, grads = outputs_and_grads(x, taus, 0.0)
+    x2, taus2 = _inputs(torso, 3, seed=1)
+    x2[0], taus2[0] = x[0], taus[0]
+    y2, grads2 = outputs_and_grads(x2, taus2, 0.05)
+    assert torch.equal(y2[0], y[0])
+    assert not torch.equal(y2[1], y[1])  # the other runs did change
+    for (name, a), (_, b) in zip(grads, grads2, strict=True):
+        assert torch.equal(a[0], b[0]), name
 
 
 @pytest.mark.parametrize("torso", ["nature", "minatar"])

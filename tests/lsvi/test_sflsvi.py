@@ -16,9 +16,37 @@ from distalign.envs.finite import (
     river_swim,
 )
 from distalign.errors import UserError
-from distalign.lsvi import LSVIConfig, run_learner
+from distalign.lsvi import LSVIConfig, linear, lsvi_ucb, run_learner, sflsvi
 from distalign.lsvi.runner import make_learner
 from distalign.lsvi.sflsvi import SFLSVI
+
+# Two learners computing the same Q by differently ordered float64 sums (sufficient statistics
+# vs raw data, N = 1 vs N moments: other shapes, other BLAS kernels) agree to ~1e-14, not bit
+# for bit. Their actions still agree exactly when every decision is clear-cut: greedy_random_ties
+# calls gaps below 1e-10 ties, so a gap of at least CLEAR (or an exact tie) cannot change side
+# under rounding. The tests check that margin instead of relying on bit-equal Q.
+CLEAR = 1e-6
+Q_ATOL = 1e-9  # float64 reassociation over <= 150 episodes of returns <= H: ~1e-14 seen
+
+
+def _smallest_gap(Q):
+    """The smallest nonzero gap max_a Q - Q(a) over all decisions (inf if none)."""
+    gaps = Q.max(-1, keepdims=True) - Q
+    gaps = gaps[gaps > 0]
+    return float(gaps.min()) if gaps.size else math.inf
+
+
+def _run_recording_q(monkeypatch, mdp, cfg, episodes, seed):
+    """run_learner, also returning every Q table the learner took a greedy decision on."""
+    seen = []
+
+    def recording(Q, u, atol=1e-10):
+        seen.append(Q.copy())
+        return linear.greedy_random_ties(Q, u, atol)
+
+    for module in (sflsvi, lsvi_ucb):
+        monkeypatch.setattr(module, "greedy_random_ties", recording)
+    return run_learner(mdp, cfg, episodes, seed=seed), np.array(seen)
 
 
 def _collect(mdp, episodes, seed=0):
@@ -70,28 +98,36 @@ def test_sufficient_statistics_equal_a_full_resolve(features):
     u = np.random.default_rng(9).random((mdp.H, mdp.S))
     pi = agent._backward(u=u, bonus=True)
     pi_ref, psi_ref = _brute_force(mdp, phi, data, cfg, u)
+    assert _smallest_gap(agent.last["Q"]) > CLEAR  # so the argmaxes are equal (see CLEAR)
     assert np.array_equal(pi, pi_ref)
     assert np.allclose(agent.last["psi_v"][:-1], psi_ref, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("make", [lambda: river_swim(S=5, H=8),
                                   lambda: random_linear_mdp(8, 3, 5, 4, np.random.default_rng(1))])
-def test_sf_lsvi_with_one_moment_takes_lsvi_ucbs_actions(make):
+def test_sf_lsvi_with_one_moment_takes_lsvi_ucbs_actions(make, monkeypatch):
     mdp = make()
-    a = run_learner(mdp, LSVIConfig(algo="sf-lsvi", n_moments=1, bonus=2.0), 150, seed=3)
-    b = run_learner(mdp, LSVIConfig(algo="lsvi-ucb", bonus=2.0), 150, seed=3)
+    a, qa = _run_recording_q(monkeypatch, mdp, LSVIConfig(algo="sf-lsvi", n_moments=1,
+                                                          bonus=2.0), 150, 3)
+    b, qb = _run_recording_q(monkeypatch, mdp, LSVIConfig(algo="lsvi-ucb", bonus=2.0), 150, 3)
+    assert _smallest_gap(qa) > CLEAR  # every decision clear-cut, so rounding cannot flip one
     assert np.array_equal(a["actions"], b["actions"])
+    np.testing.assert_allclose(qa, qb, rtol=0, atol=Q_ATOL)
     assert np.allclose(a["regret"], b["regret"])
 
 
 @pytest.mark.parametrize("cross", [True, False])
-def test_higher_moments_never_steer(cross):
+def test_higher_moments_never_steer(cross, monkeypatch):
     mdp = random_mdp(S=4, A=3, H=5, rng=np.random.default_rng(2))
-    runs = [run_learner(mdp, LSVIConfig(n_moments=n, bonus=1.0, cross_term_bonus=cross),
-                        120, seed=5) for n in (1, 2, 4)]
-    for r in runs[1:]:
-        assert np.array_equal(r["actions"], runs[0]["actions"])
-    assert runs[2]["moment_vectors_checked"] > 0
+    runs = [_run_recording_q(monkeypatch, mdp, LSVIConfig(n_moments=n, bonus=1.0,
+                                                          cross_term_bonus=cross), 120, 5)
+            for n in (1, 2, 4)]
+    (first, q_first) = runs[0]
+    assert _smallest_gap(q_first) > CLEAR  # every decision clear-cut (see CLEAR)
+    for r, q in runs[1:]:
+        assert np.array_equal(r["actions"], first["actions"])
+        np.testing.assert_allclose(q, q_first, rtol=0, atol=Q_ATOL)
+    assert runs[2][0]["moment_vectors_checked"] > 0
 
 
 def test_moment_estimates_converge_to_the_policys_exact_moments():
@@ -166,5 +202,7 @@ def test_projection_keeps_every_carried_moment_vector_feasible(projection):
     fixed = runs[True].last["psi_v"][:-1]
     assert not is_feasible(raw, mdp.H).all()
     assert is_feasible(fixed, mdp.H, tol=1e-8).all()
+    # exact: both runs compute psi_1 by the same ops on the same shapes, and the higher
+    # moments (the only values that differ) enter it with coefficient 0
     assert np.array_equal(raw[..., 0], fixed[..., 0])
     assert 0 < runs[True].n_projected <= runs[True].n_checked

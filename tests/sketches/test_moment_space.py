@@ -200,6 +200,9 @@ def test_projection_without_fixed_mean_and_raw_moments() -> None:
     dist_fixed = np.sum((fixed - psi) ** 2, axis=-1)
     assert (dist_free <= dist_fixed + 1e-9).all()  # a weaker constraint cannot be farther
     proj_raw, changed_raw = project_moments(raw, H, normalized=False)
+    # raw / H^n and psi / H round differently (~1e-16), so the two feasibility verdicts agree
+    # only because no row's margin comes near the 1e-9 tolerance; check that, then compare
+    assert np.abs(feasibility_margin(psi, H)).min() > 1e-7
     np.testing.assert_array_equal(changed_raw, changed)
     np.testing.assert_allclose(proj_raw, fixed * H ** np.arange(4), rtol=1e-9, atol=1e-12)
 

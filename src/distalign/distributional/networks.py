@@ -2,8 +2,12 @@
 
 Every parameter carries a leading run axis R, so R independent learners (seeds, reward
 settings, hyperparameter values) train in one set of tensor ops: ``torch.baddbmm`` per layer
-and one Adam over the stacked parameters (Adam is elementwise, so each run's update is exactly
-the update it would get alone). R = 1 is an ordinary single run.
+and one Adam over the stacked parameters (Adam is elementwise, so each run's update is the
+update it would get alone, given the same gradient). R = 1 is an ordinary single run. What is
+exact is that runs never mix: changing one run's inputs or weights leaves the others' outputs
+and gradients bit-identical. Equality with a separately built R = 1 network holds only to
+float rounding, since the batched kernels (oneDNN, MKL) may pick another algorithm or thread
+split for another batch shape and CPU.
 
 A network is a *torso* (features of an observation) followed by a *head*:
 
@@ -46,8 +50,8 @@ from distalign.errors import UserError, require
 INITS = ("torch", "dopamine")
 TORSOS = ("mlp", "nature", "minatar")
 HEADS = ("quantile", "iqn")
-# How the R runs of a conv layer are computed (see _BatchedConvTorso). "loop", the default, is
-# the only one whose run r is bit-identical to an R = 1 network, and the fastest on CPU.
+# How the R runs of a conv layer are computed (see _BatchedConvTorso). "loop", the default,
+# runs the very op of an R = 1 network per run, and is the fastest on CPU.
 CONV_IMPLS = ("loop", "grouped", "vmap")
 
 
@@ -250,12 +254,13 @@ class _BatchedConvTorso(BatchedTorso):
     """Conv stack (each conv + ReLU, no padding) -> flatten (C, H, W order, as
     ``nn.Flatten``) -> fully connected + ReLU, on input (R, K, C, H, W).
 
-    ``conv_impl`` picks how the R runs of a layer are computed. Runs never mix in any of them,
-    but only ``"loop"`` is *bit*-identical to R separate R = 1 networks:
+    ``conv_impl`` picks how the R runs of a layer are computed. Runs never mix in any of them:
 
     * ``"loop"`` (default): one ``F.conv2d`` per run and layer, the very op an R = 1 network
       runs, so run r's outputs and gradients equal those of the network built alone from
-      seeds[r] exactly (as for the baddbmm layers). On 2 CPU cores it was also the fastest
+      seeds[r] up to float rounding (the fully connected layers are one batched matmul, whose
+      kernel may differ with R; on some CPUs they differ by ~1e-7 relative). On 2 CPU cores it
+      was also the fastest
       at K = 32 (Nature, fwd+bwd, R = 3: ~10% faster than the other two; R = 1: a tie);
     * ``"grouped"``: the input is laid out (K, R*C, H, W) and each layer is one
       ``F.conv2d(..., groups=R)`` with the weights viewed as (R*C_out, C_in, k, k); group r
