@@ -79,8 +79,10 @@ def test_train_on_a_gymnasium_id_and_resume(tmp_path):
 
 
 def test_console_script_and_list():
+    # the timeout only guards against a hang: `list` takes ~7 s of CPU but was seen at 54 s of
+    # wall time on 2 cores shared with other test runs, so a tight limit would fail by load
     done = subprocess.run([sys.executable, "-m", "distalign.cli", "list"], capture_output=True,
-                          text=True, timeout=120)
+                          text=True, timeout=600)
     assert done.returncode == 0
     for name in ("qrdqn", "dltv", "pdltv", "pqr", "pqr-sqrtlog-opt", "nchain-sensitivity"):
         assert name in done.stdout

@@ -6,8 +6,13 @@ an exact episodic MDP; ``reproduce`` runs a study of the dissertation; ``sweep``
 ``lsvi`` options are generated from ``AgentConfig`` / ``LSVIConfig``
 (their help texts are the field docs), so the CLI and the library cannot drift apart.
 
-User errors (unknown names, out-of-range values, bad files) print one line on stderr and exit
-with status 2; a traceback means a bug in distalign.
+Exit status: 0 when the run finished; 1 when ``sweep`` finished with some failed trials; 2 for
+a user error or a file-system fault, with one line ``distalign: error: ...`` on stderr and no
+traceback; 130 when interrupted. Both kinds share status 2 (as argparse does for bad options):
+bad input names the value (``unknown algorithm 'x'``), a fault names the path (``cannot write
+OUT/results.json: No space left on device``, ``OUT is in use by another distalign run (pid
+N)``), and either way the run's earlier outputs are intact, since every file is replaced
+atomically. A traceback means a bug in distalign.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from pathlib import Path
 
 from distalign import __version__
 from distalign.errors import UserError, require
+from distalign.validation import ALLOW_INF, SEED_HELP, finite_float, float_or_inf, seed_arg
 
 # study name -> (module under distalign.experiments, function, what it reproduces)
 STUDIES = {
@@ -54,6 +60,7 @@ STUDIES = {
                        "Fig. 3.11: PQR's Delta_t schedule ablation on Pong"),
 }
 ATARI_STUDIES = ("atari", "pong-schedules")
+MAX_THREADS = 1024  # --threads: beyond any machine's cores (torch takes a C int)
 
 
 def _study(name: str):
@@ -93,7 +100,9 @@ def _field_type(f: dataclasses.Field):
                 return False
             raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
         return parse_bool
-    return {"int": int, "float": float, "str": str}.get(t, str)
+    if t == "float":  # inf and nan are no settings, except where a field says inf means one
+        return float_or_inf if f.metadata.get(ALLOW_INF) else finite_float
+    return {"int": int, "str": str}.get(t, str)
 
 
 def _add_config_options(p: argparse.ArgumentParser, cls, title: str) -> None:
@@ -118,6 +127,7 @@ def _add_agent_options(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from distalign.distributional.config import ALGORITHMS, PRESETS
+    from distalign.rundir import add_out_arguments
 
     parser = _Parser(prog="distalign", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"distalign {__version__}")
@@ -131,8 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="nchain, LunarLander-v3, minatar:<game>, atari:<Game>:<noops|sticky> "
                         "or any registered gymnasium id with a discrete action space")
     t.add_argument("--steps", type=int, required=True, help="agent steps to train")
-    t.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    t.add_argument("--out", type=Path, required=True, help="output directory")
+    t.add_argument("--seed", type=seed_arg, default=0,
+                   help=f"random seed, {SEED_HELP} (default 0)")
+    add_out_arguments(t)
     t.add_argument("--preset", default=None, choices=sorted(PRESETS),
                    help="hyperparameter preset (Table A.1 column); default: the "
                         "environment's (atari for atari:, minatar for minatar:, lunarlander "
@@ -153,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "and refills start_steps transitions before learning again")
     t.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (default 1: the models are small and extra "
-                        "threads mostly spin; raise it for big networks)")
+                        f"threads mostly spin; raise it for big networks; at most {MAX_THREADS})")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_agent_options(t)
 
@@ -168,13 +179,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="riverswim, random, linear or hard-linear")
     v.add_argument("--horizon", type=int, required=True, help="horizon H")
     v.add_argument("--episodes", type=int, required=True, help="episodes K")
-    v.add_argument("--seed", type=int, default=0, help="interaction seed (default 0)")
-    v.add_argument("--mdp-seed", type=int, default=0,
-                   help="seed of the random MDP instance (default 0)")
+    v.add_argument("--seed", type=seed_arg, default=0,
+                   help=f"interaction seed, {SEED_HELP} (default 0)")
+    v.add_argument("--mdp-seed", type=seed_arg, default=0,
+                   help=f"seed of the random MDP instance, {SEED_HELP} (default 0)")
     v.add_argument("--mdp-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="generator keyword argument, VALUE parsed as JSON (e.g. S=8); "
                         "repeatable")
-    v.add_argument("--out", type=Path, required=True, help="output directory")
+    add_out_arguments(v)
     _add_config_options(v, LSVIConfig, "learner hyperparameters")
 
     d = sub.add_parser("data", help="generate a dataset (data metaworld ...)",
@@ -188,10 +200,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--segments", type=int, required=True, help="number of 64-step segments")
     d.add_argument("--labels", default="deterministic",
                    help="sparse labels: deterministic, bt-soft or bt-sample")
-    d.add_argument("--sigma-p20", type=float, default=None,
+    d.add_argument("--sigma-p20", type=finite_float, default=None,
                    help="parameter (bias or noise) of the ~20%%-success behaviour "
                         "(default: calibrate)")
-    d.add_argument("--sigma-p50", type=float, default=None,
+    d.add_argument("--sigma-p50", type=finite_float, default=None,
                    help="parameter of the ~50%%-success behaviour (default: calibrate)")
     d.add_argument("--calibrate-episodes", type=int, default=20,
                    help="episodes per calibration evaluation (default 20)")
@@ -202,8 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "biased (the same with a random per-episode displacement) or noisy "
                         "(expert mean, noise sigma); --sigma-p20/--sigma-p50 then give b or "
                         "sigma")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--out", type=Path, required=True)
+    d.add_argument("--seed", type=seed_arg, default=0, help=f"random seed, {SEED_HELP}")
+    add_out_arguments(d)
     d.add_argument("--workers", type=int, default=None)
     d.add_argument("--quiet", action="store_true")
 
@@ -213,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("study", help="study name: " + ", ".join(STUDIES))
     r.add_argument("--preset", default="quick",
                    help="smoke (seconds), quick (minutes on 2 cores) or paper (default quick)")
-    r.add_argument("--out", type=Path, required=True, help="output directory")
+    add_out_arguments(r)
     r.add_argument("--workers", type=int, default=None,
                    help="worker processes (default: min(2, CPU count))")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -249,12 +261,15 @@ def _parse_env_args(items: list[str], flag: str = "--env-arg") -> dict:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from distalign.distributional.config import PRESETS, AgentConfig
-    from distalign.distributional.trainer import evaluate, train
+    from distalign.distributional.trainer import eval_seed, evaluate, preflight_train, train
     from distalign.envs.make import NCHAIN_NAMES, default_preset
+    from distalign.integrity import config_hash
     from distalign.io import read_json, write_config, write_csv, write_json
+    from distalign.rundir import RunDir
 
     require(args.steps >= 1, f"--steps must be >= 1, got {args.steps}")
-    require(args.threads >= 1, f"--threads must be >= 1, got {args.threads}")
+    require(1 <= args.threads <= MAX_THREADS,
+            f"--threads must be in 1..{MAX_THREADS}, got {args.threads}")
     import torch
 
     torch.set_num_threads(args.threads)
@@ -268,46 +283,52 @@ def cmd_train(args: argparse.Namespace) -> int:
             values[key[4:]] = value
     cfg = AgentConfig(algo=args.algo, **values)
     env_kwargs = _parse_env_args(args.env_arg)
-    if args.env in NCHAIN_NAMES and "right_modes" in env_kwargs:
-        env_kwargs["right_modes"] = tuple(env_kwargs["right_modes"])
+    if args.env in NCHAIN_NAMES and isinstance(env_kwargs.get("right_modes"), list):
+        env_kwargs["right_modes"] = tuple(env_kwargs["right_modes"])  # else NChainSpec refuses
     out: Path = args.out
     record = {"command": "train", "algo": args.algo, "env": args.env, "steps": args.steps,
               "seed": args.seed, "preset": preset, "env_kwargs": env_kwargs,
               "agent": cfg.to_dict()}
-    ckpt = out / "checkpoint.pt" if args.checkpoint_interval else None
-    if ckpt is not None and ckpt.exists():
-        prev = read_json(out / "config.json") if (out / "config.json").exists() else {}
-        same = {k: prev.get(k) for k in record} == json.loads(json.dumps(record))
-        require(same, f"{out} holds a checkpoint of a different run; use another --out")
-    write_config(out, record)
-    t0 = time.perf_counter()
-    agent, log = train([cfg], args.env, [args.seed], args.steps, [env_kwargs],
-                       eval_interval=args.eval_interval, eval_episodes=args.eval_episodes,
-                       progress=not args.quiet, label=f"{args.algo} on {args.env}",
-                       checkpoint=ckpt, checkpoint_interval=args.checkpoint_interval,
-                       checkpoint_replay=not args.no_checkpoint_replay)
-    wall = time.perf_counter() - t0
-    final = log.evals[-1][1][0] if log.evals else float(
-        evaluate(agent, args.env, [args.seed + 10_000], [env_kwargs], args.eval_episodes)[0])
-    rows = [{"step": s, "loss": v} for s, v in log.losses]
-    rows += [{"step": s, "episode_return": ret} for s, ret in log.episodes[0]]
-    rows += [{"step": s, "eval_return": v[0]} for s, v in log.evals]
-    rows.sort(key=lambda r: r["step"])
-    write_csv(out / "metrics.csv", rows, ["step", "loss", "episode_return", "eval_return"])
-    returns = [ret for _, ret in log.episodes[0]]
-    results = {"algo": args.algo, "env": args.env, "steps": args.steps, "seed": args.seed,
-               "final_eval_return": final, "eval_episodes": args.eval_episodes,
-               "best_eval_return": max([v[0] for _, v in log.evals], default=final),
-               "train_episodes": len(returns),
-               "last10_train_return": sum(returns[-10:]) / max(1, len(returns[-10:])),
-               "wall_seconds": wall, "agent_steps_per_second": args.steps / max(log.seconds,
-                                                                                 1e-9)}
-    write_json(out / "results.json", results)
-    return _one_row_table(out, ("algo", "env", "steps", "final eval return",
-                                "best eval return", "steps/s"),
-                          (args.algo, args.env, args.steps, f"{final:.2f}",
-                           f"{results['best_eval_return']:.2f}",
-                           f"{results['agent_steps_per_second']:.0f}"))
+    # environment options, seeds, batch vs replay and the memory estimate, before --out exists
+    preflight_train([cfg], args.env, [args.seed], args.steps, [env_kwargs],
+                    checkpoint=args.checkpoint_interval > 0,
+                    checkpoint_replay=not args.no_checkpoint_replay)
+    with RunDir(out, "train", record, overwrite=args.overwrite):
+        ckpt = out / "checkpoint.pt" if args.checkpoint_interval else None
+        if ckpt is not None and ckpt.exists():
+            prev = read_json(out / "config.json") if (out / "config.json").exists() else {}
+            same = {k: prev.get(k) for k in record} == json.loads(json.dumps(record))
+            require(same, f"{out} holds a checkpoint of a different run; use another --out")
+        write_config(out, record)
+        t0 = time.perf_counter()
+        agent, log = train([cfg], args.env, [args.seed], args.steps, [env_kwargs],
+                           eval_interval=args.eval_interval, eval_episodes=args.eval_episodes,
+                           progress=not args.quiet, label=f"{args.algo} on {args.env}",
+                           checkpoint=ckpt, checkpoint_interval=args.checkpoint_interval,
+                           checkpoint_replay=not args.no_checkpoint_replay,
+                           config_hash=config_hash(record))
+        wall = time.perf_counter() - t0
+        final = log.evals[-1][1][0] if log.evals else float(
+            evaluate(agent, args.env, [eval_seed(args.seed)], [env_kwargs], args.eval_episodes)[0])
+        rows = [{"step": s, "loss": v} for s, v in log.losses]
+        rows += [{"step": s, "episode_return": ret} for s, ret in log.episodes[0]]
+        rows += [{"step": s, "eval_return": v[0]} for s, v in log.evals]
+        rows.sort(key=lambda r: r["step"])
+        write_csv(out / "metrics.csv", rows, ["step", "loss", "episode_return", "eval_return"])
+        returns = [ret for _, ret in log.episodes[0]]
+        results = {"algo": args.algo, "env": args.env, "steps": args.steps, "seed": args.seed,
+                   "final_eval_return": final, "eval_episodes": args.eval_episodes,
+                   "best_eval_return": max([v[0] for _, v in log.evals], default=final),
+                   "train_episodes": len(returns),
+                   "last10_train_return": sum(returns[-10:]) / max(1, len(returns[-10:])),
+                   "wall_seconds": wall, "agent_steps_per_second": args.steps / max(log.seconds,
+                                                                                     1e-9)}
+        write_json(out / "results.json", results)
+        return _one_row_table(out, ("algo", "env", "steps", "final eval return",
+                                    "best eval return", "steps/s"),
+                              (args.algo, args.env, args.steps, f"{final:.2f}",
+                               f"{results['best_eval_return']:.2f}",
+                               f"{results['agent_steps_per_second']:.0f}"))
 
 
 def _one_row_table(out: Path, header: tuple, row: tuple) -> int:
@@ -328,6 +349,8 @@ def cmd_lsvi(args: argparse.Namespace) -> int:
     from distalign.experiments.sflsvi_regret import loglog_slope
     from distalign.io import write_config, write_csv, write_json
     from distalign.lsvi import LSVIConfig, run_learner
+    from distalign.lsvi.runner import check_run
+    from distalign.rundir import RunDir
 
     require(args.episodes >= 1, f"--episodes must be >= 1, got {args.episodes}")
     require(args.horizon >= 1, f"--horizon must be >= 1, got {args.horizon}")
@@ -335,30 +358,33 @@ def cmd_lsvi(args: argparse.Namespace) -> int:
     cfg = LSVIConfig(algo=args.algo, **overrides)
     mdp_kwargs = _parse_env_args(args.mdp_arg, "--mdp-arg")
     mdp = make_mdp(args.mdp, args.horizon, np.random.default_rng(args.mdp_seed), **mdp_kwargs)
+    check_run(mdp, cfg, args.episodes, args.seed, {"metrics rows": 500 * args.episodes})
     out = Path(args.out)
-    write_config(out, {"command": "lsvi", "mdp": args.mdp, "horizon": args.horizon,
-                       "mdp_kwargs": mdp_kwargs, "mdp_seed": args.mdp_seed,
-                       "episodes": args.episodes, "seed": args.seed, "learner": cfg.to_dict(),
-                       "mdp_info": mdp.info})
-    r = run_learner(mdp, cfg, args.episodes, args.seed)
-    cum = np.cumsum(r["regret"])
-    write_csv(out / "metrics.csv", [{"episode": k + 1, "regret": r["regret"][k],
-                                     "cum_regret": cum[k], "return": r["return"][k]}
-                                    for k in range(args.episodes)])
-    results = {"algo": cfg.algo, "mdp": args.mdp, "episodes": args.episodes,
-               "v_star": float(optimal_values(mdp)[1][0] @ mdp.init),
-               "cum_regret": float(cum[-1]), "loglog_slope": loglog_slope(cum),
-               "seconds": r["seconds"], "episodes_per_second": args.episodes / r["seconds"],
-               **{k: v for k, v in r.items() if k.startswith("moment_vectors")}}
-    write_json(out / "results.json", results)
-    return _one_row_table(out, ("learner", "MDP", "K", "Reg(K)", "log-log slope", "episodes/s"),
-                          (cfg.algo, args.mdp, args.episodes, f"{cum[-1]:.2f}",
-                           f"{results['loglog_slope']:.2f}",
-                           f"{results['episodes_per_second']:.0f}"))
+    record = {"command": "lsvi", "mdp": args.mdp, "horizon": args.horizon,
+              "mdp_kwargs": mdp_kwargs, "mdp_seed": args.mdp_seed, "episodes": args.episodes,
+              "seed": args.seed, "learner": cfg.to_dict(), "mdp_info": mdp.info}
+    with RunDir(out, "lsvi", record, overwrite=args.overwrite):
+        write_config(out, record)
+        r = run_learner(mdp, cfg, args.episodes, args.seed)
+        cum = np.cumsum(r["regret"])
+        write_csv(out / "metrics.csv", [{"episode": k + 1, "regret": r["regret"][k],
+                                         "cum_regret": cum[k], "return": r["return"][k]}
+                                        for k in range(args.episodes)])
+        results = {"algo": cfg.algo, "mdp": args.mdp, "episodes": args.episodes,
+                   "v_star": float(optimal_values(mdp)[1][0] @ mdp.init),
+                   "cum_regret": float(cum[-1]), "loglog_slope": loglog_slope(cum),
+                   "seconds": r["seconds"], "episodes_per_second": args.episodes / r["seconds"],
+                   **{k: v for k, v in r.items() if k.startswith("moment_vectors")}}
+        write_json(out / "results.json", results)
+        return _one_row_table(out, ("learner", "MDP", "K", "Reg(K)", "log-log slope", "episodes/s"),
+                              (cfg.algo, args.mdp, args.episodes, f"{cum[-1]:.2f}",
+                               f"{results['loglog_slope']:.2f}",
+                               f"{results['episodes_per_second']:.0f}"))
 
 
 def cmd_data(args: argparse.Namespace) -> int:
     from distalign.experiments.metaworld_data import generate
+    from distalign.rundir import RunDir
 
     require(args.source == "metaworld", f"unknown dataset source {args.source!r}; "
                                         "choose from metaworld")
@@ -368,10 +394,18 @@ def cmd_data(args: argparse.Namespace) -> int:
              if v is not None}
     for name, v in given.items():
         require(v > 0, f"--sigma-{name} must be > 0, got {v}")
-    res = generate(args.task, args.kind, args.pairing, args.segments, args.out, seed=args.seed,
-                   sigmas=given or None, calibrate_episodes=args.calibrate_episodes,
-                   labels=args.labels, segments_per_episode=args.segments_per_episode,
-                   workers=args.workers, quiet=args.quiet, behaviour=args.behaviour)
+    # what the dataset depends on (not --workers / --quiet), for the run record
+    record = {"source": args.source, "task": args.task, "kind": args.kind,
+              "pairing": args.pairing, "segments": args.segments, "labels": args.labels,
+              "sigmas": given, "calibrate_episodes": args.calibrate_episodes,
+              "segments_per_episode": args.segments_per_episode, "behaviour": args.behaviour,
+              "seed": args.seed}
+    with RunDir(args.out, f"data {args.source}", record, overwrite=args.overwrite):
+        res = generate(args.task, args.kind, args.pairing, args.segments, args.out,
+                       seed=args.seed, sigmas=given or None,
+                       calibrate_episodes=args.calibrate_episodes, labels=args.labels,
+                       segments_per_episode=args.segments_per_episode, workers=args.workers,
+                       quiet=args.quiet, behaviour=args.behaviour)
     print(f"wrote {args.out}/dataset.npz: {res['segments']} segments from {res['episodes']} "
           f"episodes (success {res['episode_success_rate']:.2f}), "
           f"{res['env_steps_per_second_per_worker']:.0f} env steps/s per worker, "
@@ -407,8 +441,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         except TypeError as e:
             raise UserError(f"bad --teacher value: {e}") from None
         extra = {"overrides": {"teacher": teacher}}
+    from distalign.rundir import RunDir
+
     t0 = time.perf_counter()
-    results = fn(args.preset, args.out, quiet=args.quiet, workers=args.workers, **extra)
+    record = {"study": args.study, "preset": args.preset, **extra}
+    with RunDir(args.out, f"reproduce {args.study}", record, overwrite=args.overwrite):
+        results = fn(args.preset, args.out, quiet=args.quiet, workers=args.workers, **extra)
     print(results["table_md"], end="")
     print(f"\nwrote {args.out}/ (results.json, table.md, metrics.csv, config.json, PNGs) "
           f"in {time.perf_counter() - t0:.0f} s")
@@ -456,6 +494,10 @@ def main(argv: list[str] | None = None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as e:  # last resort: a fault no writer turned into an OutputError
+        where = f"{e.filename}: " if e.filename is not None else ""
+        print(f"distalign: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -62,7 +62,7 @@ def test_checkpoint_without_replay_resumes_and_refills(tmp_path, capsys):
         train([cfg], "CartPole-v1", [0], 300, progress=False, checkpoint=ck,
               checkpoint_interval=100, eval_interval=50, eval_episodes=1, on_eval=stop,
               checkpoint_replay=False)
-    payload = torch.load(ck, weights_only=True)
+    payload = torch.load(ck, weights_only=True)["payload"]  # inside the integrity header
     assert "replay" not in payload["agent"] and int(payload["agent"]["t"]) == 100
     agent, log = train([cfg], "CartPole-v1", [0], 300, progress=False, checkpoint=ck,
                        checkpoint_interval=100, eval_interval=50, eval_episodes=1,

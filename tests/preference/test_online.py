@@ -145,5 +145,5 @@ def test_a_corrupt_checkpoint_is_one_clear_error(tmp_path):
     pytest.importorskip("metaworld")
     ck = tmp_path / "bad.pt"
     ck.write_bytes(b"not a checkpoint")
-    with pytest.raises(UserError, match="cannot resume"):
+    with pytest.raises(UserError, match="cannot read online PPL checkpoint"):
         train_online_ppl("button-press", SMOKE, TeacherConfig(), 0, checkpoint=ck)

@@ -19,6 +19,7 @@ default. ``greedy`` makes the criterion a behaviour policy only. In both cases t
 from __future__ import annotations
 
 import copy
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -63,6 +64,73 @@ def _auto_torso(obs_shape: tuple[int, ...]) -> str:
         return "mlp"
 
 
+class StorageLayout(NamedTuple):
+    """How a run stores and encodes its observations (shared by the agent and its memory
+    estimate, so the two cannot disagree)."""
+
+    discrete: bool
+    in_dim: int
+    obs_shape: tuple[int, ...]
+    obs_dtype: torch.dtype
+    torso: str
+    frame_stack: bool  # Atari frame stacks: FrameStackReplay instead of RunReplay
+
+
+def storage_layout(cfg: AgentConfig, obs_space: spaces.Space) -> StorageLayout:
+    discrete, in_dim, obs_shape = obs_layout(obs_space)
+    obs_dtype = (torch.int64 if discrete else torch.uint8
+                 if np.dtype(obs_space.dtype) == np.uint8 else torch.float32)
+    torso = cfg.torso
+    if torso == "auto":
+        torso = "mlp" if discrete else _auto_torso(obs_shape)
+    frame_stack = torso == "nature" and obs_dtype == torch.uint8 and len(obs_shape) == 3
+    return StorageLayout(discrete, in_dim, obs_shape, obs_dtype, torso, frame_stack)
+
+
+# feature width entering the head, and parameters before it, of the papers' conv torsos
+_CONV_TORSOS = {"nature": (512, 32 * 4 * 8 * 8 + 64 * 32 * 4 * 4 + 64 * 64 * 3 * 3 + 3136 * 512),
+                "minatar": (128, 16 * 10 * 3 * 3 + 1024 * 128)}
+
+
+def memory_estimate(configs: list[AgentConfig], obs_space: spaces.Space, n_actions: int,
+                    capacity: int) -> dict[str, int]:
+    """Bytes the agent will allocate, by part (``replay``, ``network``, ``update``), before it
+    does.
+
+    The replay is exact (its tensors are preallocated); the network counts the parameters of
+    online and target nets, their gradients and Adam's two moments, float32; ``update`` is a
+    rough bound on one gradient step's temporaries (float32)."""
+    base = configs[0]
+    lay = storage_layout(base, obs_space)
+    r = len(configs)
+    cap = max(1, min(base.memory_size, capacity))
+    if lay.frame_stack:
+        replay = FrameStackReplay.estimate_bytes(r, cap, lay.obs_shape)
+    else:
+        replay = RunReplay.estimate_bytes(r, cap, lay.obs_shape, lay.discrete, lay.obs_dtype)
+    out = n_actions if base.algo == "iqn" else n_actions * base.n_quantiles
+    if lay.torso in _CONV_TORSOS:
+        width, params = _CONV_TORSOS[lay.torso]
+    else:
+        dims = [lay.in_dim, *base.hidden]
+        params = sum(a * b + b for a, b in zip(dims[:-1], dims[1:], strict=True))
+        width = dims[-1]
+    if base.algo == "iqn":
+        params += base.iqn_embedding * width + width
+    params += width * out + out
+    # one update's largest temporaries: the (B, N, N') pairwise Huber terms and their
+    # gradient, and IQN's cosine embeddings of every sampled level
+    b = base.batch_size
+    if base.algo == "iqn":
+        n, n2 = base.iqn_n, base.iqn_n_prime
+        levels = max(n, n2, base.iqn_k) * (base.iqn_embedding + width + n_actions)
+    else:
+        n = n2 = base.n_quantiles
+        levels = n_actions * n
+    update = 4 * r * b * (2 * n * n2 + 2 * levels)
+    return {"replay": replay, "network": 5 * 4 * r * params, "update": update}
+
+
 DIRICHLET_CHUNK = 256  # PQR perturbation draws made at once (see _next_dirichlet)
 
 
@@ -82,18 +150,15 @@ class QuantileAgent:
         self.n_runs = len(configs)
         self.n_actions = n_actions
         self.device = torch.device(base.device)
-        self.discrete_obs, in_dim, obs_shape = obs_layout(obs_space)
+        lay = storage_layout(base, obs_space)
+        self.discrete_obs, in_dim, obs_shape = lay.discrete, lay.in_dim, lay.obs_shape
         self.obs_shape = obs_shape
-        self.obs_dtype = (torch.int64 if self.discrete_obs else torch.uint8
-                          if np.dtype(obs_space.dtype) == np.uint8 else torch.float32)
+        self.obs_dtype = lay.obs_dtype
         self.in_dim = in_dim
         # IQN (Dabney et al. 2018) is the one algorithm with another head: quantile values
         # at levels drawn per call instead of N fixed midpoints.
         self.iqn = base.algo == "iqn"
-        torso = base.torso
-        if torso == "auto":
-            torso = "mlp" if self.discrete_obs else _auto_torso(obs_shape)
-        self.torso = torso
+        torso = self.torso = lay.torso
         self.net = build_network(torso, "iqn" if self.iqn else "quantile",
                                  (in_dim,) if self.discrete_obs else obs_shape, n_actions,
                                  base.n_quantiles, base.hidden, seeds, self.device,
@@ -109,7 +174,7 @@ class QuantileAgent:
         # Evaluation draws from its own stream, so evaluating never changes training.
         self.eval_gen = torch.Generator().manual_seed(int(mix) + 1)
         cap = max(1, min(base.memory_size, capacity))
-        if self.torso == "nature" and self.obs_dtype == torch.uint8 and len(obs_shape) == 3:
+        if lay.frame_stack:
             # Atari frame stacks share 3 of 4 frames with their neighbours: storing each frame
             # once takes ~7.9 kB per transition instead of 56 kB (exactly the same samples)
             self.replay = FrameStackReplay(self.n_runs, cap, obs_shape, self.device)

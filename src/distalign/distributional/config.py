@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from distalign.distributional.losses import BACKENDS
 from distalign.errors import require
+from distalign.validation import check_config, check_device
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,7 @@ class AgentConfig:
     device: str = _f("cpu", "torch device (cpu, cuda, cuda:0, ...)")
 
     def __post_init__(self) -> None:
+        check_config(self)  # types, and every float finite (inf lr, kappa, c ... mean nothing)
         require(self.algo in ALGORITHMS,
                 f"unknown algorithm {self.algo!r}; choose from {', '.join(ALGORITHMS)}")
         require(self.n_quantiles >= 2, f"n_quantiles must be >= 2, got {self.n_quantiles}")
@@ -120,6 +122,8 @@ class AgentConfig:
             require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
         require(self.loss_backend in BACKENDS,
                 f"loss_backend must be one of {BACKENDS}, got {self.loss_backend!r}")
+        # a device this machine has, by its canonical name (a torch.device becomes its name)
+        object.__setattr__(self, "device", check_device(self.device))
 
     @property
     def algorithm(self) -> Algorithm:

@@ -38,6 +38,16 @@ class RunReplay:
         self.pos = 0
         self.size = 0
 
+    @staticmethod
+    def estimate_bytes(n_runs: int, capacity: int, obs_shape: tuple[int, ...], discrete_obs: bool,
+               obs_dtype: torch.dtype | None = None) -> int:
+        """Bytes the buffer ``RunReplay(n_runs, capacity, ...)`` allocates, without allocating:
+        obs and next_obs, then int64 actions and float32 rewards and flags."""
+        if obs_dtype is None:
+            obs_dtype = torch.int64 if discrete_obs else torch.float32
+        per_obs = obs_dtype.itemsize * (1 if discrete_obs else math.prod(obs_shape))
+        return n_runs * capacity * (2 * per_obs + 8 + 4 + 4)
+
     def add(self, obs, actions, rewards, next_obs, terminated) -> None:
         """Add one transition per run. ``terminated`` excludes truncation: a time-limit end
         still bootstraps from ``next_obs`` (the true final observation)."""
@@ -149,6 +159,16 @@ class FrameStackReplay:
         self._prev: torch.Tensor | None = None  # the last add's (R, 2S, H, W) obs ++ next_obs
         self._prev_ids: list[list[int]] = []
         self._build_candidates()
+
+    @staticmethod
+    def estimate_bytes(n_runs: int, capacity: int, obs_shape: tuple[int, ...],
+               frame_reserve: float = 1.1) -> int:
+        """Bytes ``FrameStackReplay(n_runs, capacity, obs_shape)`` allocates at first (the ring
+        grows beyond this only for data with many short episodes), without allocating."""
+        s, h, w = (int(d) for d in obs_shape)
+        n_frames = math.ceil(capacity * frame_reserve) + 4 * s + 2 * s
+        per_slot = 2 * s * 8 + 8 + 8 + 4 + 4  # refs, alloc_start, action, reward, flag
+        return n_runs * (n_frames * h * w + capacity * per_slot)
 
     # ------------------------------------------------------------------------------ layout
     def _build_candidates(self) -> None:

@@ -58,6 +58,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from distalign.errors import UserError, require
+from distalign.validation import check_config
 
 MODES = ("train", "eval")
 BACKENDS = ("sync", "ale")
@@ -128,6 +129,7 @@ class AtariProtocol:
             value = getattr(self, field)
             require(isinstance(value, bool | np.bool_), f"{field} must be a bool, got {value!r}")
             object.__setattr__(self, field, bool(value))
+        check_config(self)  # last: the inputs above may be numpy scalars
 
     def with_overrides(self, **overrides: Any) -> AtariProtocol:
         """Copy with some fields replaced; unknown names are a :class:`UserError`."""

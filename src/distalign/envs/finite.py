@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from distalign.errors import UserError, require
+from distalign.validation import check_kwargs, check_memory
 
 _ATOL = 1e-8
 
@@ -253,6 +254,16 @@ def one_hot_features(S: int, A: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------- generators
+def check_mdp_size(H: int, S: int, A: int, M: int, name: str) -> None:
+    """Refuse, before anything is drawn, an MDP whose arrays cannot fit in memory: the
+    (H, S, A, S) kernels and (H, S, A, M) reward tables in float64, twice over (the generator's
+    draws and the validated copy; the sampler and the solvers hold as much again, counted by
+    :func:`distalign.lsvi.runner.estimate_bytes`)."""
+    n = H * S * A
+    parts = {"kernels": 2 * 8 * n * S, "rewards": 2 * 2 * 8 * n * M}
+    check_memory(sum(parts.values()), f"the {name} MDP (H={H}, S={S}, A={A})", parts)
+
+
 def _rewards_from_means(means: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
     """Rewards with the given means in [0, 1]: exactly (``deterministic``) or Bernoulli."""
     require(kind in ("deterministic", "bernoulli"),
@@ -274,6 +285,7 @@ def random_mdp(S: int, A: int, H: int, rng: np.random.Generator, reward_atoms: i
     require(reward_atoms >= 1 and concentration > 0,
             "reward_atoms must be >= 1 and concentration > 0")
     require(reward_grid is None or reward_grid >= 1, "reward_grid must be >= 1")
+    check_mdp_size(H, S, A, reward_atoms, "random")
     Hg = 1 if stationary else H
     P = rng.dirichlet(np.full(S, concentration), size=(Hg, S, A))
     rv = rng.random((Hg, S, A, reward_atoms))
@@ -309,6 +321,7 @@ def river_swim(S: int = 6, H: int = 20, p_right: float = 0.35, p_stay: float = 0
                     ("p_end_left", p_end_left), ("r_left", r_left), ("r_right", r_right)):
         require(0.0 <= p <= 1.0, f"{name} must be in [0, 1], got {p}")
     require(p_right + p_stay <= 1.0, "p_right + p_stay must be <= 1")
+    check_mdp_size(H, S, 2, 2, "RiverSwim")
     P = np.zeros((S, 2, S))
     for s in range(S):
         P[s, 0, max(s - 1, 0)] = 1.0
@@ -343,6 +356,8 @@ def random_linear_mdp(S: int, A: int, H: int, d: int, rng: np.random.Generator,
     require(S >= 1 and A >= 1 and H >= 1 and d >= 1, f"S, A, H, d must be >= 1, got "
             f"{(S, A, H, d)}")
     require(concentration > 0, "concentration must be > 0")
+    check_mdp_size(H, S, A, 2, "linear")
+    check_memory(8 * (S * A * d + 2 * H * d * S), f"the linear MDP's features (d={d})")
     phi = rng.dirichlet(np.full(d, concentration), size=(S, A))
     mu = rng.dirichlet(np.full(S, concentration), size=(H, d))
     theta = rng.random((H, d))
@@ -373,6 +388,7 @@ def hard_linear_mdp(H: int, d: int, rng: np.random.Generator, delta: float | Non
     gap = delta / (d - 1) / 2 if gap is None else gap
     require(0 < delta < 1 and gap >= 0 and delta + (d - 1) * gap <= 1
             and delta - (d - 1) * gap >= 0, "need 0 <= delta +- (d-1)*gap <= 1")
+    check_mdp_size(H, 2, 2 ** (d - 1), 1, "hard-linear")
     signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * (d - 1), indexing="ij")).reshape(d - 1, -1).T
     A = signs.shape[0]
     mu = gap * rng.choice([-1.0, 1.0], size=(H, d - 1))
@@ -392,18 +408,21 @@ def hard_linear_mdp(H: int, d: int, rng: np.random.Generator, delta: float | Non
                        info=dict(H=H, d=d, delta=delta, gap=gap, mu=mu.tolist()))
 
 
-def make_mdp(name: str, H: int, rng: np.random.Generator, **kwargs) -> EpisodicMDP:
+def make_mdp(name: str, H: int, rng: np.random.Generator, /, **kwargs) -> EpisodicMDP:
     """Build a named generator's MDP (``riverswim``, ``random``, ``linear``, ``hard-linear``)."""
-    makers = {
-        "riverswim": lambda: river_swim(H=H, **kwargs),
-        "random": lambda: random_mdp(H=H, rng=rng, **{"S": 10, "A": 3, **kwargs}),
-        "linear": lambda: random_linear_mdp(H=H, rng=rng, **{"S": 20, "A": 4, "d": 8, **kwargs}),
-        "hard-linear": lambda: hard_linear_mdp(H=H, rng=rng, **{"d": 4, **kwargs}),
+    makers = {  # generator, its defaults here, whether it draws from rng
+        "riverswim": (river_swim, {}, False),
+        "random": (random_mdp, {"S": 10, "A": 3}, True),
+        "linear": (random_linear_mdp, {"S": 20, "A": 4, "d": 8}, True),
+        "hard-linear": (hard_linear_mdp, {"d": 4}, True),
     }
     require(name in makers, f"unknown MDP {name!r}; choose from {', '.join(makers)}")
+    fn, defaults, random = makers[name]
+    # names and types first, so that S=5.5 or right_modes=... is one line naming the argument
+    check_kwargs(fn, kwargs, f"bad parameter for MDP {name!r}", fixed=("H", "rng"))
     try:
-        return makers[name]()
-    except TypeError as e:  # an unknown keyword from the command line
+        return fn(H=H, **({"rng": rng} if random else {}), **{**defaults, **kwargs})
+    except TypeError as e:  # anything the annotations could not tell
         raise UserError(f"bad parameter for MDP {name!r}: {e}") from None
 
 

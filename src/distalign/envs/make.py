@@ -30,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 
 from distalign.errors import UserError, require
+from distalign.validation import check_kwargs
 
 NCHAIN_NAMES = ("nchain", "distalign/NChain-v0")
 LUNAR_NAMES = ("LunarLander-v3", "lunarlander")
@@ -106,6 +107,7 @@ def make_run_envs(env_id: str, seeds: Sequence[int], env_kwargs: Sequence[dict] 
     kwargs = list(env_kwargs) if env_kwargs is not None else [{} for _ in range(n)]
     if len(kwargs) != n:
         raise UserError("need one env_kwargs entry per run")
+    check_env_kwargs(env_id, kwargs)
     if env_id in NCHAIN_NAMES:
         from distalign.envs.nchain import NChainSpec, NChainVectorEnv
 
@@ -144,6 +146,49 @@ def make_run_envs(env_id: str, seeds: Sequence[int], env_kwargs: Sequence[dict] 
     probe.close()
     return gym.vector.SyncVectorEnv([factory(kw) for kw in kwargs],
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def check_env_kwargs(env_id: str, kwargs: Sequence[dict]) -> None:
+    """Refuse, naming the argument, environment options the environment does not take or of
+    the wrong type (by its constructor's annotations) before anything is built: a wrong
+    ``--env-arg`` would otherwise be a TypeError deep inside a constructor, or pass silently
+    until the first step."""
+    import dataclasses
+
+    for kw in kwargs:
+        require(isinstance(kw, dict), f"environment options must be a mapping, got {kw!r}")
+        if not kw:
+            continue
+        if env_id in NCHAIN_NAMES:
+            from distalign.envs.nchain import NChainSpec
+
+            check_kwargs(NChainSpec, kw, "N-Chain option")
+        elif env_id.startswith("minatar:"):
+            from distalign.envs.minatar import make_minatar
+
+            check_kwargs(make_minatar, kw, "MinAtar option", fixed=("game", "seed"))
+        elif env_id.startswith("atari:"):
+            from distalign.envs.atari import AtariProtocol, make_atari_vector
+
+            fields = {f.name: f.type for f in dataclasses.fields(AtariProtocol)
+                      if f.name != "name"}
+            check_kwargs(make_atari_vector, kw, "Atari option",
+                         fixed=("game", "protocol", "seeds", "mode"), extra=fields)
+        else:
+            _check_gym_kwargs("LunarLander-v3" if env_id in LUNAR_NAMES else env_id, kw)
+
+
+def _check_gym_kwargs(env_id: str, kw: dict) -> None:
+    """gym.make's own options plus the keyword arguments of the id's constructor."""
+    try:
+        spec = gym.spec(env_id)
+        creator = spec.entry_point
+        if isinstance(creator, str):
+            creator = gym.envs.registration.load_env_creator(creator)
+    except Exception:  # noqa: BLE001 - not loadable here: gym.make will say why
+        return
+    extra = {"max_episode_steps": "int | None", "disable_env_checker": "bool | None"}
+    check_kwargs(creator, kw, f"{env_id} option", extra=extra)
 
 
 def _same_kwargs(env_id: str, kwargs: list[dict]) -> None:

@@ -37,6 +37,7 @@ from gymnasium.vector.utils import batch_space
 from scipy import special
 
 from distalign.errors import UserError, require
+from distalign.validation import check_config
 
 ENV_ID = "distalign/NChain-v0"
 
@@ -133,6 +134,7 @@ class NChainSpec:
         )
         require(int(steps) >= 1, f"max_steps must be >= 1, got {steps}")
         object.__setattr__(self, "max_steps", int(steps))
+        check_config(self)  # last: the inputs above may be lists and numpy scalars
 
     @property
     def right_mean(self) -> float:
@@ -401,6 +403,53 @@ class NChainVectorEnv(VectorEnv):
                 "_final_info": ended.copy(),
             }
         return self.states.copy(), rewards, terminated, truncated, infos
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything the next step depends on: each chain's state and step within its
+        episode, and the shared generator's state (PCG64: 128-bit ints).
+
+        With :meth:`set_state` this lets a checkpointed run continue its episodes in progress
+        and draw the same rewards as a run that was never interrupted. Plain Python values
+        (lists, dicts, ints, str), so a checkpoint stores them without pickling any class."""
+        return {"states": [int(x) for x in self.states], "steps": [int(x) for x in self.steps],
+                "rng": _plain(self._np_random.bit_generator.state)}
+
+    def set_state(self, state: Any) -> None:
+        """Restore what :meth:`get_state` returned; anything that could not have come from
+        these chains (another number of runs, a state or step counter out of range, a
+        generator state of another kind) is a :class:`UserError` saying which part."""
+        require(isinstance(state, dict) and {"states", "steps", "rng"} <= set(state),
+                "an N-Chain state must be a dict with states, steps and rng")
+        states = np.asarray(state["states"])
+        steps = np.asarray(state["steps"])
+        for name, a in (("states", states), ("steps", steps)):
+            require(a.shape == (self.num_envs,) and np.issubdtype(a.dtype, np.integer),
+                    f"N-Chain {name} must be {self.num_envs} integers, got {a.tolist()!r}")
+        require(bool(np.all((states >= 0) & (states < N_STATES))),
+                f"N-Chain states must lie in [0, {N_STATES}), got {states.tolist()}")
+        require(bool(np.all((steps >= 0) & (steps < self._max_steps))),
+                f"N-Chain step counters must lie in [0, max_steps), got {steps.tolist()}")
+        rng = state["rng"]
+        bit_gen = self._np_random.bit_generator
+        require(isinstance(rng, dict) and rng.get("bit_generator") == type(bit_gen).__name__,
+                f"the N-Chain generator state must be a {type(bit_gen).__name__} state")
+        saved = bit_gen.state
+        try:
+            bit_gen.state = rng
+        except (TypeError, ValueError, KeyError, OverflowError) as e:
+            bit_gen.state = saved
+            raise UserError(f"bad N-Chain generator state: {e}") from None
+        self.states = states.astype(np.int64)
+        self.steps = steps.astype(np.int64)
+
+
+def _plain(x: Any) -> Any:
+    """A generator state as builtins only (numpy may hand back numpy integers)."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
 
 
 # ---------------------------------------------------------------------------------------------

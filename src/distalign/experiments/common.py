@@ -13,6 +13,10 @@ import hashlib
 import io
 import json
 import os
+import signal
+import sys
+import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -22,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from distalign.errors import UserError
+from distalign.integrity import CorruptFile, manifest, read_npz, verify_manifest, warn
 from distalign.io import write_bytes
 from distalign.progress import Progress
 
@@ -42,23 +47,111 @@ def _part_path(out: Path, job: Job) -> Path:
     return Path(out) / "parts" / f"{job.key}.npz"
 
 
+_RESERVED = ("_checksums", "_digest")
+
+
 def load_part(path: Path, digest: str) -> dict[str, np.ndarray] | None:
+    """The arrays of a finished job, or None when the job must be (re)computed.
+
+    A part is recomputed, with one warning line, whenever it cannot be read *and* validated:
+    truncated or empty, damaged (bad CRC, a flipped byte anywhere), some other file in its
+    place, arrays missing or differing from its per-array checksum manifest, or computed for
+    another configuration (``digest``, the job's). It never raises and never returns arrays
+    other than the ones :func:`save_part` wrote."""
+    path = Path(path)
     if not path.exists():
         return None
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError):
-        return None  # unreadable or truncated: recompute
-    if str(data.pop("_digest", "")) != digest:
+        data = read_npz(path, required=_RESERVED)
+        listed = data.pop("_checksums")
+        if listed.dtype.kind != "U" or listed.shape != ():
+            raise CorruptFile("its checksum manifest is not a string")
+        verify_manifest(data, str(listed))
+        saved = data.pop("_digest")
+    except CorruptFile as e:
+        warn(f"recomputing {path}: {e}")
+        return None
+    if saved.dtype.kind != "U" or saved.shape != () or str(saved) != digest:
+        warn(f"recomputing {path}: it was computed for a different configuration")
         return None
     return data
 
 
 def save_part(path: Path, digest: str, data: dict[str, np.ndarray]) -> None:
+    """Write a job's arrays atomically with its config digest and a checksum manifest of
+    every array (the manifest goes first in the archive, where losing the end of the zip
+    directory cannot drop it)."""
+    clash = sorted(set(data) & set(_RESERVED))
+    if clash:
+        raise ValueError(f"part arrays may not be named {clash}")
+    arrays = {"_digest": np.array(digest), **{k: np.asarray(v) for k, v in data.items()}}
     buf = io.BytesIO()
-    np.savez_compressed(buf, _digest=np.array(digest), **data)
+    np.savez_compressed(buf, _checksums=np.array(manifest(arrays)), **arrays)
     write_bytes(path, buf.getvalue())
+
+
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+WATCHDOG_SECONDS = 0.5
+
+
+def exit_with_parent(parent_pid: int, kernel: bool = True) -> None:
+    """Make this worker process die when process ``parent_pid`` (its parent) dies.
+
+    A SIGKILLed study otherwise leaves its spawn workers (~450 MB each, busy on a job whose
+    result nobody will read) and, through them, the multiprocessing resource tracker alive
+    until their jobs end. Two guards, because neither covers every case alone:
+
+    - Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``: the kernel kills us the moment the parent
+      goes, even while we are deep in a C loop. It fires when the parent *thread* that
+      started us exits, so the parent passes ``kernel=True`` only when it starts workers from
+      its main thread (whose end is the process's end).
+    - a daemon thread polling ``os.getppid()`` every ``WATCHDOG_SECONDS``: portable, and
+      covers pools started from other threads. Once the parent is gone we are re-parented,
+      so the pid changes.
+
+    SIGKILL / ``os._exit`` rather than a clean shutdown: a worker holds nothing worth saving
+    (its files are written atomically, so at most a temporary sibling is left), and a Python
+    exception could leave it blocked on the pool's queue, which its sibling workers keep open.
+    The spawn start method is assumed: the worker's parent is the process that made the pool
+    (a forkserver would be the parent instead).
+    """
+    if kernel and sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(ctypes.c_int(PR_SET_PDEATHSIG), ctypes.c_ulong(int(signal.SIGKILL)),
+                       ctypes.c_ulong(0), ctypes.c_ulong(0), ctypes.c_ulong(0))
+        except (OSError, AttributeError):  # pragma: no cover - no libc prctl: the thread covers
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the guard above was in place
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(WATCHDOG_SECONDS)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="distalign-parent-watchdog", daemon=True).start()
+
+
+def _start_worker(parent_pid: int, kernel: bool, then: Callable[[], None] | None) -> None:
+    exit_with_parent(parent_pid, kernel)
+    if then is not None:
+        then()
+
+
+def worker_pool(workers: int, initializer: Callable[[], None] | None = None
+                ) -> ProcessPoolExecutor:
+    """A pool of ``workers`` spawn processes that exit when this process dies (see
+    :func:`exit_with_parent`), each running ``initializer`` (a top-level function) first.
+
+    Submit to it from the thread that made it: the kernel guard follows the thread that starts
+    the workers, which in ``ProcessPoolExecutor`` is the one calling ``submit``."""
+    kernel = threading.current_thread() is threading.main_thread()
+    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                               initializer=_start_worker,
+                               initargs=(os.getpid(), kernel, initializer))
 
 
 def _init_worker() -> None:
@@ -100,8 +193,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
             results[job.key] = data
             bar.update(len(results))
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                                 initializer=_init_worker) as pool:
+        with worker_pool(workers, _init_worker) as pool:
             futures = {pool.submit(_run_job, job.fn, job.kwargs): job for job in todo}
             for fut in as_completed(futures):
                 job = futures[fut]

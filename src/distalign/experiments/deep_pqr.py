@@ -115,15 +115,28 @@ def train_cell(env_id: str, algo: str, preset: str, agent: dict, seeds: list[int
     from distalign.distributional.config import PRESETS as AGENT_PRESETS
     from distalign.distributional.config import AgentConfig
     from distalign.distributional.trainer import train
+    from distalign.integrity import CorruptFile, warn
 
     values = {**AGENT_PRESETS[preset], **agent}
     if "hidden" in values:
         values["hidden"] = tuple(values["hidden"])
     cfg = AgentConfig(algo=algo, **values)
-    _, log = train([cfg] * len(seeds), env_id, seeds, steps, [env_kwargs] * len(seeds),
-                   eval_interval=eval_every, eval_episodes=eval_episodes, progress=False,
-                   checkpoint=Path(checkpoint), checkpoint_interval=checkpoint_every,
-                   checkpoint_replay=checkpoint_replay)
+
+    def run():
+        return train([cfg] * len(seeds), env_id, seeds, steps, [env_kwargs] * len(seeds),
+                     eval_interval=eval_every, eval_episodes=eval_episodes, progress=False,
+                     checkpoint=Path(checkpoint), checkpoint_interval=checkpoint_every,
+                     checkpoint_replay=checkpoint_replay)
+
+    try:
+        _, log = run()
+    except CorruptFile as e:
+        # A cell's checkpoint is only a cache of its progress: a damaged one, or one left by
+        # an earlier version of the cell's config, is recomputed like a damaged part, so the
+        # study always finishes (a lone `train` refuses instead: there the file is the user's).
+        warn(f"restarting the cell from step 0: {e}")
+        Path(checkpoint).unlink(missing_ok=True)
+        _, log = run()
     # the finished cell becomes a part file; its checkpoint (replay included: ~80 MB for a
     # MinAtar cell) is no longer needed
     Path(checkpoint).unlink(missing_ok=True)

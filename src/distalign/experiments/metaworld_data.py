@@ -45,9 +45,11 @@ from pathlib import Path
 
 import numpy as np
 
-from distalign.errors import require
+from distalign.errors import UserError, require
 from distalign.experiments.common import Job, default_workers, run_jobs
+from distalign.integrity import warn
 from distalign.io import read_json, write_config, write_json
+from distalign.validation import check_memory, check_seed
 
 KINDS = {"homogeneous": (("p50", 1.0),), "heterogeneous": (("p20", 0.5), ("p50", 0.5))}
 SEGMENT_LENGTH = 64
@@ -145,10 +147,15 @@ def _calibration(out: Path, task: str, behaviour: str, episodes: int, seed: int
     if cache.exists():
         try:
             saved = read_json(cache)
-        except (OSError, ValueError):
+        except UserError as e:  # a cache: recompute it
+            warn(f"recomputing {cache}: {e}")
             saved = {}
+        sigmas, calibration = saved.get("sigmas"), saved.get("calibration")
         if saved.get("key") == key:
-            return saved["sigmas"], saved["calibration"]
+            if (isinstance(sigmas, dict) and isinstance(calibration, dict)
+                    and all(isinstance(sigmas.get(k), (int, float)) for k in ("p20", "p50"))):
+                return sigmas, calibration
+            warn(f"recomputing {cache}: it lacks the calibrated parameters")
     cal = calibrate(task, targets=(0.2, 0.5), episodes=episodes, seed=seed, behaviour=behaviour)
     sigmas = {"p20": float(cal[0.2].sigma), "p50": float(cal[0.5].sigma)}
     calibration = {"p20": float(cal[0.2].success_rate), "p50": float(cal[0.5].success_rate),
@@ -164,6 +171,7 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
              workers: int | None = None, quiet: bool = False, behaviour: str = "goal-biased"
              ) -> dict:
     """Write ``OUT/dataset.npz`` (format of ``preference.data``) and ``OUT/results.json``."""
+    check_seed(seed)
     from distalign.envs.metaworld import resolve_task
     from distalign.preference.data import (
         Labeler,
@@ -181,6 +189,12 @@ def generate(task: str, kind: str, pairing: str, n_segments: int, out: Path, see
             "sparse pairing compares each segment once: --segments must be even")
     require(1 <= segment_length <= 250 and segments_per_episode >= 1 and episodes_per_part >= 1,
             "segment length in [1, 250]; segments per episode and episodes per part >= 1")
+    # the segments are concatenated in memory before they are written: refuse a count that
+    # cannot fit before any episode runs (float32 observations of 39 numbers and actions of 4
+    # per step, kept twice while the parts are joined)
+    per_segment = segment_length * (39 + 4) * 4 * 2 + 64
+    check_memory(n_segments * per_segment, f"a dataset of {n_segments} segments",
+                 {"segments": n_segments * per_segment})
     out = Path(out)
     names = [n for n, _ in KINDS[kind]]
     if sigmas is None:

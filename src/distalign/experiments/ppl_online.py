@@ -162,7 +162,15 @@ def _read_evals(checkpoint: Path) -> tuple[list, list]:
     if not path.exists():
         return [], []
     d = read_json(path)
-    return list(d["steps"]), list(d["success"])
+    steps, success = d.get("steps"), d.get("success")
+    # the evaluations before the checkpoint cannot be recomputed from it: refuse, don't guess
+    require(isinstance(steps, list) and isinstance(success, list)
+            and len(steps) == len(success)
+            and all(isinstance(s, int) and not isinstance(s, bool) for s in steps)
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in success),
+            f"{path} is corrupt (it must hold equal-length lists 'steps' and 'success'); "
+            f"delete it and {checkpoint} to rerun that run from the start")
+    return steps, success
 
 
 def _write_evals(checkpoint: Path, steps, success) -> None:

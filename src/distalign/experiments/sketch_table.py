@@ -14,14 +14,12 @@ metrics.csv (one row per sketch with the numeric evidence).
 from __future__ import annotations
 
 import zlib
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from distalign.errors import require
-from distalign.experiments.common import check_preset, default_workers
+from distalign.experiments.common import check_preset, default_workers, worker_pool
 from distalign.io import write_config, write_csv, write_json, write_text
 from distalign.progress import Progress
 from distalign.sketches.checks import check_closedness, check_unbiasedness
@@ -186,7 +184,7 @@ def run_sketch_table(preset: str, out: Path, quiet: bool = False,
             raw[n] = classify_sketch(n, p)
             bar.update(i + 1)
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with worker_pool(workers) as pool:
             for i, res in enumerate(pool.map(classify_sketch, names, [p] * len(names))):
                 raw[res["name"]] = res
                 bar.update(i + 1)

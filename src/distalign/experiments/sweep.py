@@ -16,6 +16,10 @@ hyperparameter setting).
 
 Ray is imported only when trials must run, so ``--dry-run``, :func:`load_grid` and
 :func:`expand` work without it.
+
+A grid may hold at most :data:`MAX_TRIALS` (100,000) trials, counted from the axis lengths
+before anything is expanded: a grid of 10^8 settings is refused with its count instead of
+exhausting memory while its trial list is built.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from typing import Any
 
 from distalign.errors import UserError, require
 from distalign.io import read_json, write_csv, write_json, write_text
+from distalign.validation import check_config, check_seed, finite_float
 
 RAY_MISSING = "the sweep engine needs Ray: pip install 'distalign[sweep]'"
 
@@ -61,6 +66,9 @@ FORBIDDEN_FIELDS = {"algo": "use 'algos'",
                     "device": "use gpus_per_trial (--gpus-per-trial) for cuda"}
 _SAFE = re.compile(r"[^A-Za-z0-9._=+-]+")
 MAX_READABLE = 100  # characters of the readable part of an id (the hash keeps it unique)
+#: Most trials one grid may expand into (each is a process, a directory and a results row;
+#: a bigger study is several sweeps).
+MAX_TRIALS = 100_000
 
 
 def _agent_fields() -> dict[str, dataclasses.Field]:
@@ -137,6 +145,8 @@ class Grid:
         require(ok, f"seeds must be a list of ints, got {self.seeds!r}")
         require(len(self.seeds) > 0, "seeds must not be empty")
         require(len(set(self.seeds)) == len(self.seeds), f"seeds has duplicates: {self.seeds}")
+        for seed in self.seeds:
+            check_seed(seed, "seeds entries")
         require(_is_int(self.steps) and self.steps >= 1,
                 f"steps must be an int >= 1, got {self.steps!r}")
         if self.preset is not None:
@@ -147,7 +157,21 @@ class Grid:
         object.__setattr__(self, "seeds", tuple(self.seeds))
         object.__setattr__(self, "train_args", self._check_train_args(self.train_args))
         object.__setattr__(self, "grid", self._check_grid(self.grid, algos))
+        n = self.n_trials
+        require(n <= MAX_TRIALS, f"the grid has {n:,} trials ({len(algos)} algos x "
+                                 f"{len(envs)} envs x {len(self.seeds)} seeds x the settings "
+                                 f"of each algo); at most {MAX_TRIALS:,} are allowed, split it "
+                                 "into several sweeps")
+        check_config(self)  # last: the checks above normalise lists into tuples
         self._check_resolvable()
+
+    @property
+    def n_trials(self) -> int:
+        """How many trials :func:`expand` makes, from the axis lengths alone (nothing is
+        expanded: a grid too big to expand is counted as fast as a small one)."""
+        settings = sum(math.prod(len(v) for v in self.hyperparameters(a).values())
+                       for a in self.algos)
+        return settings * len(self.envs) * len(self.seeds)
 
     def _check_resolvable(self) -> None:
         """Every environment name and every (algorithm, preset, setting) AgentConfig must be
@@ -257,9 +281,12 @@ def load_grid(path: str | Path) -> Grid:
     """Read and validate a grid file; every problem is one ``UserError`` line naming it."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise UserError(f"cannot read sweep grid {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise UserError(f"{path}: not UTF-8 text (byte {e.object[e.start]:#04x} at offset "
+                        f"{e.start}); a sweep grid is a JSON file") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
@@ -564,8 +591,12 @@ def run_sweep(grid: Grid | Mapping, out: Path, address: str | None = None,
     grid = grid if isinstance(grid, Grid) else Grid.from_dict(grid)
     require(workers is None or (_is_int(workers) and workers >= 1),
             f"workers must be an int >= 1, got {workers!r}")
-    require(cpus_per_trial > 0, f"cpus_per_trial must be > 0, got {cpus_per_trial}")
-    require(gpus_per_trial >= 0, f"gpus_per_trial must be >= 0, got {gpus_per_trial}")
+    require(isinstance(cpus_per_trial, int | float) and math.isfinite(cpus_per_trial)
+            and cpus_per_trial > 0, f"cpus_per_trial must be a finite number > 0, got "
+                                    f"{cpus_per_trial!r}")
+    require(isinstance(gpus_per_trial, int | float) and math.isfinite(gpus_per_trial)
+            and gpus_per_trial >= 0, f"gpus_per_trial must be a finite number >= 0, got "
+                                     f"{gpus_per_trial!r}")
     out = Path(out).resolve()  # workers may run elsewhere: give them absolute paths
     write_json(out / "sweep.json", grid.to_dict())
     trials = expand(grid, out, device="cuda" if gpus_per_trial > 0 else None)
@@ -635,23 +666,26 @@ def _run_on_ray(todo: list[Trial], total: int, done: int, address: str | None,
 def add_sweep_parser(sub: argparse._SubParsersAction) -> None:
     """The ``sweep`` subcommand, built by ``sub``'s own parser class (the CLI's one-line
     errors)."""
+    from distalign.rundir import add_out_arguments
+
     s = sub.add_parser(
         "sweep", help="run a grid of train runs on Ray (resumable) and tabulate them",
         description="Expand GRID (JSON: algos, envs, seeds, steps, preset, train_args, grid) "
                     "into distalign train runs under OUT/trials/<id>, run the unfinished ones "
                     "on Ray and write OUT/results.json, metrics.csv, table.md and sweep.json. "
-                    "Exit status 1 when some trial failed (the others still finish).")
+                    "Exit status 1 when some trial failed (the others still finish). A grid "
+                    f"may hold at most {MAX_TRIALS:,} trials.")
     s.add_argument("grid", type=Path, metavar="GRID", help="grid spec (JSON file)")
-    s.add_argument("--out", type=Path, required=True, help="output directory")
+    add_out_arguments(s)
     s.add_argument("--address", default=None,
                    help="Ray cluster address (e.g. auto or ray://host:10001); default: a "
                         "local Ray. Cluster nodes must see --out at the same path")
     s.add_argument("--workers", type=int, default=None,
                    help="trials at once (default: min(2, CPU count) locally, as many as the "
                         "cluster fits on one)")
-    s.add_argument("--cpus-per-trial", type=float, default=1.0,
+    s.add_argument("--cpus-per-trial", type=finite_float, default=1.0,
                    help="Ray CPUs reserved per trial (default 1)")
-    s.add_argument("--gpus-per-trial", type=float, default=0.0,
+    s.add_argument("--gpus-per-trial", type=finite_float, default=0.0,
                    help="Ray GPUs reserved per trial; > 0 trains with --device cuda (default 0)")
     s.add_argument("--dry-run", action="store_true",
                    help="print the trials and their train commands, run nothing")
@@ -659,12 +693,19 @@ def add_sweep_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """``distalign sweep``: 0 when every trial finished, 1 when some failed."""
+    """``distalign sweep``: 0 when every trial finished, 1 when some failed.
+
+    The sweep holds ``OUT`` (:class:`distalign.rundir.RunDir`) while it runs; a rerun with a
+    changed grid continues the same directory (new settings get new trial directories), and
+    each trial holds its own ``OUT/trials/<id>``."""
+    from distalign.rundir import RunDir, check_out_path
+
     grid = load_grid(args.grid)
     require(args.workers is None or args.workers >= 1, "--workers must be >= 1")
     require(args.cpus_per_trial > 0, "--cpus-per-trial must be > 0")
     require(args.gpus_per_trial >= 0, "--gpus-per-trial must be >= 0")
-    if args.dry_run:
+    if args.dry_run:  # writes nothing, so it neither creates nor locks OUT
+        check_out_path(args.out)
         trials = expand(grid, Path(args.out).resolve(),
                         device="cuda" if args.gpus_per_trial > 0 else None)
         finished = 0
@@ -674,9 +715,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(f"{'done' if mark else 'todo'}  {t.id}  distalign {shlex.join(t.argv)}")
         print(f"{len(trials)} trials: {finished} finished, {len(trials) - finished} to run")
         return 0
-    res = run_sweep(grid, args.out, address=args.address, workers=args.workers,
-                    cpus_per_trial=args.cpus_per_trial, gpus_per_trial=args.gpus_per_trial,
-                    quiet=args.quiet)
+    with RunDir(args.out, "sweep", grid.to_dict(), overwrite=args.overwrite, match="kind"):
+        res = run_sweep(grid, args.out, address=args.address, workers=args.workers,
+                        cpus_per_trial=args.cpus_per_trial,
+                        gpus_per_trial=args.gpus_per_trial, quiet=args.quiet)
     print(res["table_md"], end="")
     print(f"\n{res['trials']} trials: {len(res['ran'])} ran, {len(res['resumed'])} already "
           f"finished, {len(res['failed'])} failed; wrote {args.out}/ (results.json, "

@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass, field
 
 from distalign.errors import require
+from distalign.validation import check_config
 
 ALGORITHMS = {
     "sf-lsvi": "SF-LSVI: N normalized-moment ridge regressions, width bonus on the first (Alg. 3)",
@@ -52,6 +53,7 @@ class LSVIConfig:
                       "in between)")
 
     def __post_init__(self) -> None:
+        check_config(self)  # types, and every float finite (lam = inf is no regulariser)
         require(self.algo in ALGORITHMS,
                 f"unknown algorithm {self.algo!r}; choose from {', '.join(ALGORITHMS)}")
         require(self.n_moments >= 1, f"n_moments must be >= 1, got {self.n_moments}")

@@ -52,7 +52,18 @@ key                    dtype           shape                       meaning
 ``pair_label``         float64         (P,)                        P(first preferred) in [0, 1]
 ``meta_json``          str             ()                          JSON object: generator
                                                                    parameters (never pickle)
+``checksums_json``     str             ()                          JSON object: array name ->
+                                                                   checksum of every other
+                                                                   array (optional: files
+                                                                   written before it load
+                                                                   unchecked)
 =====================  ==============  ==========================  =============================
+
+The checksum manifest (:func:`distalign.integrity.manifest`) is the first member of the
+archive and is verified on load, so a damaged file (a flipped byte that zip's own CRC misses,
+a zip directory that lost its last members) is refused rather than read with arrays silently
+missing. Every member's declared shape is checked against its size in the archive before
+anything is allocated.
 
 Why ``.npz`` rather than Minari or HDF5: a preference dataset is a dozen rectangular arrays
 that fit in memory (the MetaWorld size of §5.3.1, 20k segments x 64 steps x 39 float32
@@ -74,8 +85,6 @@ import dataclasses
 import io
 import json
 import re
-import zipfile
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,7 +93,9 @@ import numpy as np
 from scipy.special import expit
 
 from distalign.errors import UserError, require
+from distalign.integrity import CorruptFile, manifest, read_npz, verify_manifest
 from distalign.io import write_bytes
+from distalign.validation import check_config
 
 FORMAT = "distalign-preference"
 VERSION = 1
@@ -571,6 +582,7 @@ class Labeler:
     temperature: float = 1.0
 
     def __post_init__(self) -> None:
+        check_config(self)
         require(self.scorer in SCORERS,
                 f"unknown scorer {self.scorer!r}; choose from {', '.join(SCORERS)}")
         require(self.kind in LABEL_RULES,
@@ -738,19 +750,24 @@ def save_dataset(path: Path | str, segments: SegmentSet, pairs: PreferenceSet | 
         pairs.check_indices(len(segments))
         arrays.update(pair_first=pairs.first, pair_second=pairs.second, pair_label=pairs.label)
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez_compressed(buf, checksums_json=np.array(manifest(arrays)), **arrays)
     write_bytes(Path(path), buf.getvalue())
 
 
 def _read_arrays(path: Path) -> dict[str, np.ndarray]:
+    """Every array of the archive, sizes checked before allocation, the checksum manifest
+    verified when the file has one; any reader failure (zip damage, an unsupported zip
+    version, a truncated member, a pickled array) is one line naming the file."""
     try:
-        z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise ValueError("not an .npz archive")
-        with z:
-            return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError) as e:
-        raise UserError(f"cannot read dataset {path}: {e}") from e
+        data = read_npz(path, required=("format",))
+        if "checksums_json" in data:
+            listed = data.pop("checksums_json")
+            if listed.dtype.kind != "U" or listed.shape != ():
+                raise CorruptFile("checksums_json is not a string")
+            verify_manifest(data, str(listed))
+        return data
+    except CorruptFile as e:
+        raise UserError(f"cannot read dataset {path}: {e}") from None
 
 
 def load_dataset(path: Path | str) -> tuple[SegmentSet, PreferenceSet | None, dict]:

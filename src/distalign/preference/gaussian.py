@@ -34,6 +34,7 @@ from distalign.preference.data import (
     require_min_length,
     require_policy_labels,
 )
+from distalign.validation import check_config
 
 METHODS = ("sft", "cpl", "ppl", "ppl-det")
 
@@ -57,6 +58,7 @@ class GaussianConfig:
     eval_every: int = 5_000
 
     def __post_init__(self) -> None:
+        check_config(self)
         require(self.method in METHODS,
                 f"unknown method {self.method!r}; choose from {', '.join(METHODS)}")
         require(self.lr > 0 and self.alpha > 0, "lr and alpha must be > 0")

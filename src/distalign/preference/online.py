@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import pickle
 import time
 from collections import deque
 from collections.abc import Callable
@@ -58,10 +57,10 @@ import numpy as np
 import torch
 
 from distalign.errors import require
-from distalign.io import save_torch
 from distalign.preference import losses as L
 from distalign.preference.gaussian import GaussianPolicy
 from distalign.preference.teacher import TeacherConfig, teacher_answers
+from distalign.validation import check_config, check_seed
 
 RANKS = ("high-regret", "low-regret", "none")
 
@@ -94,6 +93,7 @@ class OnlinePPLConfig:
     def __post_init__(self) -> None:
         from distalign.envs.metaworld import EPISODE_LENGTH, ORACLE_SCORERS
 
+        check_config(self)
         require(self.lr > 0 and self.alpha > 0, "lr and alpha must be > 0")
         require(self.lam >= 0, f"lam must be >= 0, got {self.lam}")
         require(self.lookahead >= 0, f"lookahead L must be >= 0, got {self.lookahead}")
@@ -273,6 +273,7 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
     ``policy``, ``store`` (every answered query) and ``bank`` (the last ``history`` + 1 phases:
     their windows and the actor parameters that rolled them out).
     """
+    check_seed(seed)
     from distalign.envs.metaworld import ExpertPolicy, make_env, record_episode
 
     torch.manual_seed(seed)
@@ -287,8 +288,10 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
     bank: deque = deque(maxlen=cfg.history + 1)  # the recent phase and `history` before it
     st = {"step": 0, "feedback": 0, "eval_steps": [], "feedback_at_eval": [],
           "heldout_accuracy": [], "train_success": [], "seconds": 0.0}
+    ckpt_hash = run_hash(task, cfg, teacher, seed)
     if checkpoint is not None and Path(checkpoint).exists():
-        _load(Path(checkpoint), policy, opt, store, bank, st, rng, env)
+        _load(Path(checkpoint), policy, opt, store, bank, st, rng, env, ckpt_hash,
+              cfg.total_steps)
     t0 = time.perf_counter() - st["seconds"]
     std = math.exp(cfg.log_std)
 
@@ -344,7 +347,7 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
         st["seconds"] = time.perf_counter() - t0
         if checkpoint is not None and (st["step"] % cfg.checkpoint_every == 0
                                        or st["step"] >= cfg.total_steps):
-            _save(Path(checkpoint), policy, opt, store, bank, st, rng, env)
+            _save(Path(checkpoint), policy, opt, store, bank, st, rng, env, ckpt_hash)
     return {"env_steps": st["step"], "eval_steps": np.array(st["eval_steps"]),
             "feedback": np.array(st["feedback_at_eval"]),
             "heldout_accuracy": np.array(st["heldout_accuracy"], dtype=np.float64),
@@ -356,10 +359,27 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
 # ------------------------------------------------------------------------------ checkpoints
 
 
+CHECKPOINT_KIND = "online PPL checkpoint"
+_RESUMABLE = ("total_steps", "checkpoint_every")  # a resumed run may change these
+
+
+def run_hash(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, seed: int) -> str:
+    """The config hash online PPL checkpoints carry: everything that decides the run except
+    what a resume may change (``total_steps``, ``checkpoint_every``)."""
+    from distalign.integrity import config_hash
+
+    config = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _RESUMABLE}
+    return config_hash({"task": task, "seed": int(seed), "config": config,
+                        "teacher": dataclasses.asdict(teacher)})
+
+
 def _save(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,
-          rng: np.random.Generator, env) -> None:
+          rng: np.random.Generator, env, config_hash: str | None = None) -> None:
     """Everything the loop needs to continue bit-for-bit, as tensors and plain Python values
-    (loadable with ``weights_only=True``), written to a temp file and renamed into place."""
+    (loadable with ``weights_only=True``), with the run's config hash and a content digest,
+    written to a temp file and renamed into place."""
+    from distalign.integrity import save_checked
+
     state = {
         "policy": policy.state_dict(), "opt": opt.state_dict(),
         "store": {k: torch.from_numpy(v) for k, v in store.data.items()},
@@ -368,27 +388,41 @@ def _save(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,
         "st": st, "rng": rng.bit_generator.state,
         "env_rng": env.unwrapped.np_random.bit_generator.state,
     }
-    save_torch(path, state)
+    save_checked(path, state, CHECKPOINT_KIND, config_hash)
 
 
 def _load(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,
-          rng: np.random.Generator, env) -> None:
-    from distalign.errors import UserError
+          rng: np.random.Generator, env, config_hash: str | None = None,
+          total_steps: int | None = None) -> None:
+    """Restore the loop from ``path``: verified (digest, config hash), then its values checked
+    (counters in range, every entry present, tensors of this policy's shapes); any problem is
+    one line naming the file."""
+    from distalign.integrity import CorruptFile, load_checked, unfit
 
+    state = load_checked(path, CHECKPOINT_KIND, config_hash, map_location="cpu")
     try:
-        state = torch.load(path, weights_only=True)
+        saved = state["st"]
+        require(isinstance(saved, dict) and set(st) <= set(saved),
+                f"its loop state lacks {sorted(set(st) - set(saved or {}))}")
+        for name in ("step", "feedback"):
+            v = saved[name]
+            require(isinstance(v, int) and v >= 0, f"its counter {name} is {v!r}, not >= 0")
+        require(total_steps is None or saved["step"] <= total_steps,
+                f"it is at env step {saved['step']}, beyond total_steps {total_steps}")
         policy.load_state_dict(state["policy"])
         opt.load_state_dict(state["opt"])
-    except (RuntimeError, KeyError, EOFError, ValueError, OSError,
-            pickle.UnpicklingError) as e:
-        raise UserError(f"cannot resume from {path}: {e.__class__.__name__}: "
-                        f"{str(e).splitlines()[0] if str(e) else 'unreadable checkpoint'}"
-                        ) from None
-    store.data = {k: v.numpy() for k, v in state["store"].items()}
+        data = {k: v.numpy() for k, v in state["store"].items()}
+        windows = [({k: v.numpy() for k, v in b["windows"].items()}, b["actor"])
+                   for b in state["bank"]]
+        rng_state, env_rng = state["rng"], state["env_rng"]
+        rng.bit_generator.state = rng_state
+        env.unwrapped.np_random.bit_generator.state = env_rng
+    except CorruptFile:
+        raise
+    except (KeyError, RuntimeError, ValueError, TypeError, IndexError, AttributeError) as e:
+        raise unfit(path, CHECKPOINT_KIND, e) from None
+    store.data = data
     bank.clear()
-    for b in state["bank"]:
-        bank.append({"windows": {k: v.numpy() for k, v in b["windows"].items()},
-                     "actor": b["actor"]})
-    st.update(state["st"])
-    rng.bit_generator.state = state["rng"]
-    env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+    for w, actor in windows:
+        bank.append({"windows": w, "actor": actor})
+    st.update(saved)

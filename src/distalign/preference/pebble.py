@@ -114,13 +114,15 @@ from distalign.envs.metaworld import (
     resolve_task,
 )
 from distalign.errors import require
-from distalign.io import save_torch
+from distalign.integrity import CorruptFile, config_hash, load_checked, save_checked, unfit
 from distalign.preference.losses import preference_loss
 from distalign.preference.teacher import TeacherConfig, teacher_answers
+from distalign.validation import check_config, check_device, check_seed
 
 QUERY_KINDS = ("uniform", "disagreement", "entropy")
 SCORERS = ("advantage", "reward")
 CHECKPOINT_VERSION = 1
+CHECKPOINT_KIND = "PEBBLE checkpoint"
 _RESUMABLE_FIELDS = ("total_steps", "checkpoint_every", "device")
 """Config fields a resumed run may change (the rest must match the checkpoint)."""
 
@@ -203,6 +205,7 @@ class PebbleConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
+        check_config(self)
         require(self.query in QUERY_KINDS, f"unknown query selection {self.query!r}; "
                                            f"choose one of {', '.join(QUERY_KINDS)}")
         require(self.scorer in SCORERS, f"unknown oracle scorer {self.scorer!r}; "
@@ -249,10 +252,7 @@ class PebbleConfig:
         _episodes(self.eval_every, "eval_every", EPISODE_LENGTH)
         _episodes(self.checkpoint_every, "checkpoint_every", EPISODE_LENGTH)
         require(isinstance(self.device, str), f"device must be a string, got {self.device!r}")
-        try:
-            torch.device(self.device)
-        except RuntimeError:
-            require(False, f"unknown torch device {self.device!r}")
+        check_device(self.device)  # parsable, and present on this machine
 
     def replace(self, **kw: Any) -> PebbleConfig:
         return dataclasses.replace(self, **kw)
@@ -1016,7 +1016,9 @@ class Pebble:
             state["cuda_rng"] = torch.cuda.get_rng_state(self.device)
         return state
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def check_state(self, state: dict[str, Any]) -> None:
+        """Refuse, in one line saying what differs, a checkpoint of another run or one whose
+        counters are out of range."""
         require(state.get("version") == CHECKPOINT_VERSION,
                 f"checkpoint version {state.get('version')!r} is not {CHECKPOINT_VERSION}")
         saved, current = state["meta"], self._meta()
@@ -1031,6 +1033,12 @@ class Pebble:
         require(int(state["step"]) <= self.cfg.total_steps,
                 f"checkpoint is at env step {state['step']}, beyond total_steps "
                 f"{self.cfg.total_steps}")
+        for name in ("step", "total_feedback", "labeled_feedback"):
+            require(int(state[name]) >= 0, f"checkpoint counter {name} is {state[name]}, "
+                    "below 0")
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.check_state(state)
         self.step = int(state["step"])
         self.total_feedback = int(state["total_feedback"])
         self.labeled_feedback = int(state["labeled_feedback"])
@@ -1086,12 +1094,22 @@ def train_pebble(task: str, cfg: PebbleConfig, teacher_cfg: TeacherConfig, seed:
         reward ensemble) with ``n_parameters_parts``, ``seconds`` (wall time, summed over
         resumed calls) and ``env_steps``.
     """
+    check_seed(seed)
     started = time.perf_counter()
     run = Pebble(task, cfg, teacher_cfg, seed)
     run.on_session = on_session
     path = None if checkpoint is None else Path(checkpoint)
+    ckpt_hash = config_hash(run._meta())
     if path is not None and path.exists():
-        run.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        state = load_checked(path, CHECKPOINT_KIND, ckpt_hash, map_location="cpu",
+                             explain=run.check_state)
+        try:
+            run.load_state_dict(state)
+        except CorruptFile:
+            raise
+        except (KeyError, RuntimeError, ValueError, TypeError, IndexError,
+                AttributeError) as e:  # ValueError covers the UserErrors of the checks
+            raise unfit(path, CHECKPOINT_KIND, e) from None
     previous = run.seconds
 
     def elapsed() -> float:
@@ -1104,6 +1122,6 @@ def train_pebble(task: str, cfg: PebbleConfig, teacher_cfg: TeacherConfig, seed:
         if path is not None and (run.step % cfg.checkpoint_every == 0
                                  or run.step == cfg.total_steps):
             run.seconds = elapsed()
-            save_torch(path, run.state_dict())
+            save_checked(path, run.state_dict(), CHECKPOINT_KIND, ckpt_hash)
     run.seconds = elapsed()
     return run.results()

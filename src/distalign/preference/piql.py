@@ -27,6 +27,7 @@ from distalign.errors import require
 from distalign.preference import losses as L
 from distalign.preference.data import DensePairs, PreferenceSet, SegmentSet
 from distalign.preference.gaussian import GaussianPolicy, _pairs
+from distalign.validation import check_config
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,7 @@ class PIQLConfig:
     max_weight: float = 100.0
 
     def __post_init__(self) -> None:
+        check_config(self)
         require(self.lr > 0 and self.batch >= 1 and self.transition_batch >= 1,
                 "lr must be > 0 and batch sizes >= 1")
         require(self.reward_steps >= 0 and self.steps >= 0, "step counts must be >= 0")

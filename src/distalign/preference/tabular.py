@@ -26,6 +26,7 @@ import torch
 from distalign.errors import require
 from distalign.preference import losses as L
 from distalign.preference.data import label_pairs
+from distalign.validation import check_config
 
 METHODS = ("bc", "sft", "cpl", "dpo", "ppl", "ppl-det", "ppl-exact")
 
@@ -46,6 +47,7 @@ class TabularConfig:
     discounted: bool = False  # ppl: weights gamma^l (the data's gamma) instead of 1/L
 
     def __post_init__(self) -> None:
+        check_config(self)
         require(self.method in METHODS,
                 f"unknown method {self.method!r}; choose from {', '.join(METHODS)}")
         require(self.steps >= 1 and self.batch >= 1, "steps and batch must be >= 1")

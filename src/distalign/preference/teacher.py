@@ -36,13 +36,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 from scipy.special import expit
 
 from distalign.errors import require
+from distalign.validation import ALLOW_INF, check_config
 
 
 @dataclass(frozen=True)
@@ -52,13 +53,14 @@ class TeacherConfig:
     oracle as ``beta <= 0``; here it is ``beta = inf``. Defaults: the oracle teacher that
     PEBBLE's MetaWorld runs and the dissertation use."""
 
-    beta: float = math.inf
+    beta: float = field(default=math.inf, metadata={ALLOW_INF: True})  # inf: the oracle
     gamma: float = 1.0
     eps_mistake: float = 0.0
     skip: float = 0.0
     equal: float = 0.0
 
     def __post_init__(self) -> None:
+        check_config(self, prefix="teacher ")
         require(isinstance(self.beta, int | float) and self.beta > 0,
                 f"teacher beta must be > 0 (inf for the oracle), got {self.beta!r}")
         require(0.0 < self.gamma <= 1.0, f"teacher gamma must be in (0, 1], got {self.gamma!r}")
