@@ -11,7 +11,7 @@ fi
 if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
   .venv/bin/pip install --quiet "torch==2.13.0"
 fi
-if ! .venv/bin/python -c "import distalign, pytest, ruff" >/dev/null 2>&1 \
+if ! .venv/bin/python -c "import distalign, pytest, ruff, hypothesis" >/dev/null 2>&1 \
    || [ pyproject.toml -nt .venv/.distalign-installed ]; then
   .venv/bin/pip install --quiet -e ".[test]"
   touch .venv/.distalign-installed
