@@ -365,26 +365,25 @@ def check_memory(needed: int, what: str, parts: Mapping[str, int] | None = None,
 
 
 # ------------------------------------------------------------------------- argparse types
-def finite_float(text: str) -> float:
-    """argparse type: a float that is a number (``inf`` and ``nan`` cannot be settings)."""
+def _parse_float(text: str, allow_inf: bool) -> float:
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"invalid float value: {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    if math.isnan(v) or (math.isinf(v) and not allow_inf):
+        raise argparse.ArgumentTypeError(
+            f"expected {'a' if allow_inf else 'a finite'} number, got {text!r}")
     return v
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a float that is a number (``inf`` and ``nan`` cannot be settings)."""
+    return _parse_float(text, allow_inf=False)
 
 
 def float_or_inf(text: str) -> float:
     """argparse type for the few settings where infinity means something: NaN refused."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid float value: {text!r}") from None
-    if math.isnan(v):
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
-    return v
+    return _parse_float(text, allow_inf=True)
 
 
 def seed_arg(text: str) -> int:
