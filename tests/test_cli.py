@@ -23,7 +23,10 @@ def _err_line(capsys) -> str:
 @pytest.mark.parametrize(
     "argv, fragment",
     [
-        (["train", "--algo", "nope", "--env", "nchain", "--steps", "5"], "unknown algorithm"),
+        (["train", "--algo", "nope", "--env", "nchain", "--steps", "5"],
+         "argument --algo: invalid choice: 'nope' (choose from 'qrdqn', 'dltv'"),
+        (["train", "--algo", "pqr", "--env", "nchain", "--steps", "5", "--torso", "resnet"],
+         "argument --torso: invalid choice: 'resnet' (choose from 'auto', 'mlp'"),
         (["train", "--algo", "pqr", "--env", "NoSuchEnv-v9", "--steps", "5"],
          "unknown environment"),
         (["train", "--algo", "pqr", "--env", "nchain", "--steps", "0"], "--steps must be >= 1"),
@@ -39,7 +42,7 @@ def _err_line(capsys) -> str:
           "reward_std=-1"], "reward_std"),
         (["train", "--algo", "qrdqn", "--env", "nchain", "--steps", "5", "--lr", "abc"],
          "invalid float value"),
-        (["reproduce", "nope"], "unknown study"),
+        (["reproduce", "nope"], "argument STUDY: invalid choice: 'nope'"),
         (["reproduce", "nchain", "--preset", "huge"], "unknown preset"),
     ],
 )
@@ -101,15 +104,19 @@ def test_lsvi_command_writes_the_run_contract(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--algo", "dqn", "--mdp", "riverswim"], "unknown algorithm"),
-    (["--algo", "sf-lsvi", "--mdp", "grid"], "unknown MDP"),
+    (["--algo", "dqn", "--mdp", "riverswim"], "argument --algo: invalid choice: 'dqn'"),
+    (["--algo", "sf-lsvi", "--mdp", "grid"], "argument --mdp: invalid choice: 'grid'"),
     (["--algo", "sf-lsvi", "--mdp", "riverswim", "--lam", "0"], "lam must be > 0"),
     (["--algo", "sf-lsvi", "--mdp", "riverswim", "--n-moments", "0"], "n_moments"),
     (["--algo", "sf-lsvi", "--mdp", "riverswim", "--mdp-arg", "S=1"], "S >= 2"),
     (["--algo", "sf-lsvi", "--mdp", "riverswim", "--mdp-arg", "S"], "KEY=VALUE"),
 ])
 def test_lsvi_bad_input_is_one_line(tmp_path, capsys, argv, message):
-    code = main(["lsvi", *argv, "--horizon", "3", "--episodes", "2", "--out", str(tmp_path)])
+    try:
+        code = main(["lsvi", *argv, "--horizon", "3", "--episodes", "2", "--out",
+                     str(tmp_path)])
+    except SystemExit as e:  # argparse: an invalid choice
+        code = e.code
     err = capsys.readouterr().err
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
 

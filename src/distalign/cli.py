@@ -1,10 +1,14 @@
-"""The ``distalign`` command.
+"""The ``distalign`` command: train, fit, evaluate and compare the learners of "A Distributional
+Perspective on Human-Aligned Decision Making under Uncertainty", and reproduce its studies.
 
-``train`` runs one chapter-3 learner on one environment; ``lsvi`` runs one chapter-4 learner on
-an exact episodic MDP; ``reproduce`` runs a study of the dissertation; ``sweep`` runs a grid of
-``train`` runs on Ray (local or a cluster); ``list`` shows what exists. The ``train`` /
-``lsvi`` options are generated from ``AgentConfig`` / ``LSVIConfig``
-(their help texts are the field docs), so the CLI and the library cannot drift apart.
+``train`` runs one chapter-3 learner on one environment; ``fit`` one offline preference learner
+on a dataset file; ``online`` online PPL or PEBBLE on a MetaWorld task; ``eval`` evaluates a
+saved model (and records videos); ``lsvi`` runs one chapter-4 learner on an exact episodic MDP;
+``data`` generates a preference dataset; ``reproduce`` runs a study of the dissertation;
+``sweep`` runs a grid of ``train`` runs on Ray; ``list`` shows what exists. Every learner's
+options are generated from its config dataclass (:mod:`distalign.options`; their help texts are
+the field docs), so the CLI and the library cannot drift apart, and each command calls one
+library function (:mod:`distalign.api.runs`, the studies' ``run_*``).
 
 Exit status: 0 when the run finished; 1 when ``sweep`` finished with some failed trials; 2 for
 a user error or a file-system fault, with one line ``distalign: error: ...`` on stderr and no
@@ -18,16 +22,19 @@ atomically. A traceback means a bug in distalign.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import sys
 import time
-import typing
 from pathlib import Path
 
 from distalign import __version__
+from distalign.api.runs import MAX_THREADS, add_train_parser, cmd_train, one_row_table
 from distalign.errors import UserError, require
-from distalign.validation import ALLOW_INF, SEED_HELP, finite_float, float_or_inf, seed_arg
+from distalign.options import Parser, add_config_options, config_overrides, parse_pairs, run_command
+from distalign.validation import SEED_HELP, finite_float, seed_arg
+
+_Parser = Parser  # the name tests and older code import
+_parse_env_args = parse_pairs
+__all__ = ["MAX_THREADS", "STUDIES", "build_parser", "cmd_train", "main"]
 
 # study name -> (module under distalign.experiments, function, what it reproduces)
 STUDIES = {
@@ -35,6 +42,9 @@ STUDIES = {
                "Table 3.1, Fig. 3.5, Fig. 3.6: N-Chain optimal-action counts and densities"),
     "nchain-sensitivity": ("nchain", "run_sensitivity",
                            "Fig. 3.7: W2 to the ground truth over the c / Delta_0 grid"),
+    "nchain-design": ("nchain_design", "run_design",
+                      "Table 3.1's unstated choices: width x lr x init for all four algorithms, "
+                      "DLTV readings (t, sigma_+, c, target action)"),
     "sketch-table": ("sketch_table", "run_sketch_table",
                      "Fig. 4.1: Bellman closedness / unbiasedness of each sketch, computed"),
     "sflsvi-regret": ("sflsvi_regret", "run_sflsvi_regret",
@@ -44,6 +54,9 @@ STUDIES = {
                         "density reconstruction"),
     "ppl-tabular": ("ppl_tabular", "run_ppl_tabular",
                     "Table 5.2 shape on exact MaxEnt MDPs: BC, SFT, CPL, DPO, PPL, PPL-det"),
+    "ppl-mismatch": ("ppl_mismatch", "run_ppl_mismatch",
+                     "§5.2.1 / Fig. 5.3 as a curve: PPL - CPL against the likelihood-mismatch "
+                     "rate on exact MDPs"),
     "ppl-online": ("ppl_online", "run_ppl_online",
                    "Fig. 5.6, C.11-C.13: online PPL vs PEBBLE on MetaWorld, query and look-ahead "
                    "ablations"),
@@ -60,9 +73,6 @@ STUDIES = {
                        "Fig. 3.11: PQR's Delta_t schedule ablation on Pong"),
 }
 ATARI_STUDIES = ("atari", "pong-schedules")
-MAX_THREADS = 1024  # --threads: beyond any machine's cores (torch takes a C int)
-
-
 def _study(name: str):
     import importlib
 
@@ -73,110 +83,149 @@ def _study(name: str):
     return getattr(mod, fn), presets
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error message and exit status 2."""
+MDPS = ("riverswim", "random", "linear", "hard-linear")  # envs.finite.make_mdp's generators
 
-    def error(self, message: str) -> typing.NoReturn:
-        self.exit(2, f"distalign: error: {message} (see {self.prog} --help)\n")
+DESCRIPTION = """distalign trains, fits and evaluates the learners of "A Distributional Perspective
+on Human-Aligned Decision Making under Uncertainty" -- distributional RL exploration (PQR,
+QR-DQN, DLTV, p-DLTV, IQN), provable distributional RL (SF-LSVI, LSVI-UCB, UCBVI) and
+policy-labeled preference learning (PPL, CPL, SFT, BC, DPO, P-IQL, online PPL, PEBBLE) -- and
+reproduces the dissertation's tables and figures. Every run writes config.json, results.json,
+table.md (and metrics.csv, model.pt where there are any) into --out; bad input is one line
+and exit status 2."""
 
+EPILOG = """examples:
+  distalign train --algo pqr --env CartPole-v1 --steps 20000 --gamma 0.99 --out runs/pqr
+  distalign eval --model runs/pqr --episodes 10
+  distalign fit --algo ppl --data data/dataset.npz --out runs/ppl
+  distalign lsvi --algo sf-lsvi --mdp riverswim --horizon 20 --episodes 500 --out runs/sf
+  distalign reproduce nchain --preset quick --out runs/nchain
+  distalign list
 
-def _field_type(f: dataclasses.Field):
-    """argparse type of an ``AgentConfig`` field (annotations are strings under
-    ``from __future__ import annotations``)."""
-    t = str(f.type)
-    if "tuple" in t:
-        def parse_tuple(s: str) -> tuple[int, ...]:
-            try:
-                return tuple(int(x) for x in s.split(",") if x.strip())
-            except ValueError:
-                raise argparse.ArgumentTypeError(
-                    f"expected comma-separated ints, got {s!r}") from None
-        return parse_tuple
-    if t == "bool":
-        def parse_bool(s: str) -> bool:
-            if s.lower() in ("1", "true", "yes", "on"):
-                return True
-            if s.lower() in ("0", "false", "no", "off"):
-                return False
-            raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
-        return parse_bool
-    if t == "float":  # inf and nan are no settings, except where a field says inf means one
-        return float_or_inf if f.metadata.get(ALLOW_INF) else finite_float
-    return {"int": int, "str": str}.get(t, str)
+Python: from distalign import PQR; PQR(gamma=0.99).learn("CartPole-v1", 20_000).save("m.pt")
+(docs/quickstart.md, docs/library.md)"""
 
 
-def _add_config_options(p: argparse.ArgumentParser, cls, title: str) -> None:
-    """One option per field of a config dataclass (except ``algo``), help from its metadata."""
-    g = p.add_argument_group(title)
-    for f in dataclasses.fields(cls):
-        if f.name == "algo":
-            continue
-        default = f.default
-        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-        g.add_argument(f"--{f.name.replace('_', '-')}", dest=f"cfg_{f.name}", default=None,
-                       type=_field_type(f), metavar=f.name.upper(),
-                       help=f"{f.metadata.get('help', '')} (default {shown})")
+def _closed(module, **names: str) -> dict[str, tuple]:
+    """{field: the module's constant ``names[field]``} for the constants the module has."""
+    out = {}
+    for field_name, const in names.items():
+        value = getattr(module, const, None)
+        if value:
+            out[field_name] = tuple(value)
+    return out
 
 
-def _add_agent_options(p: argparse.ArgumentParser) -> None:
-    from distalign.distributional.config import AgentConfig
+def _add_fit_parser(sub) -> None:
+    from distalign.api.preference import FIT_ALGOS
+    from distalign.preference import data as D
+    from distalign.preference import losses
+    from distalign.preference.gaussian import GaussianConfig
+    from distalign.preference.piql import PIQLConfig
+    from distalign.preference.tabular import TabularConfig
+    from distalign.rundir import add_out_arguments
 
-    _add_config_options(p, AgentConfig,
-                        "learner hyperparameters (default: the preset, then Table A.1)")
+    f = sub.add_parser(
+        "fit", help="fit one offline preference learner on a dataset file",
+        description="Fit BC, SFT, CPL, DPO, PPL, PPL-det or P-IQL on a preference dataset "
+                    "(distalign data, or any file in the format of docs/dataset-format.md) "
+                    "and write config.json, results.json, table.md and model.pt into --out. "
+                    "Discrete data train the tabular softmax policy (TabularConfig), "
+                    "continuous data the Gaussian MLP policy (GaussianConfig) or P-IQL "
+                    "(PIQLConfig); each option applies to the learners named after it.")
+    f.add_argument("--algo", required=True, choices=list(FIT_ALGOS), help="method")
+    f.add_argument("--data", required=True, type=Path, help="dataset file (.npz)")
+    f.add_argument("--seed", type=seed_arg, default=0, help=f"random seed, {SEED_HELP}")
+    add_out_arguments(f)
+    f.add_argument("--labeler", default=None, choices=list(D.SCORERS),
+                   help="datasets without pairs: the score that labels dense pairs (default: "
+                        "regret, else optimal-advantage, else partial-return, whichever the "
+                        "data have)")
+    f.add_argument("--label-rule", default=None, choices=["deterministic", "bt-soft"],
+                   help="datasets without pairs: hard labels or Bradley-Terry probabilities "
+                        "(default deterministic)")
+    add_config_options(f, [TabularConfig, GaussianConfig, PIQLConfig], "learner settings",
+                       skip=("method",),
+                       choices=_closed(losses, boundary="BOUNDARIES", contrast="CONTRASTS"),
+                       owners={TabularConfig: "tabular", GaussianConfig: "gaussian",
+                               PIQLConfig: "p-iql"})
+
+
+def _add_online_parser(sub) -> None:
+    from distalign.preference import online, pebble
+    from distalign.preference.online import OnlinePPLConfig
+    from distalign.preference.pebble import PebbleConfig
+    from distalign.rundir import add_out_arguments
+
+    o = sub.add_parser("online", help="online PPL or PEBBLE on a MetaWorld task",
+                       description="Learn a MetaWorld task from scratch with a scripted "
+                                   "teacher's preferences; write config.json, results.json, "
+                                   "table.md and model.pt into --out.")
+    learners = o.add_subparsers(dest="online_algo", required=True, parser_class=type(o))
+    for name, cls, closed, text in (
+            ("ppl", OnlinePPLConfig, _closed(online, rank="RANKS"),
+             "online PPL (Sec. 5.3.4, Table C.2)"),
+            ("pebble", PebbleConfig, _closed(pebble, query="QUERY_KINDS", scorer="SCORERS"),
+             "PEBBLE (B-Pref's MetaWorld settings)")):
+        p = learners.add_parser(name, help=text, description=text)
+        p.add_argument("--task", required=True,
+                       help="MetaWorld task, e.g. door-open, button-press, drawer-open, "
+                            "plate-slide, sweep-into, bin-picking")
+        p.add_argument("--steps", type=int, required=True, help="environment steps")
+        p.add_argument("--seed", type=seed_arg, default=0, help=f"random seed, {SEED_HELP}")
+        add_out_arguments(p)
+        p.add_argument("--teacher", action="append", default=[], metavar="KEY=VALUE",
+                       help="the scripted teacher's B-Pref parameters (beta, gamma, "
+                            "eps_mistake, skip, equal); default: the oracle")
+        p.add_argument("--checkpoint", action="store_true",
+                       help="save OUT/checkpoint.pt as configured (checkpoint_every); a rerun "
+                            "with the same --out resumes from it")
+        add_config_options(p, cls, f"{name} settings", skip=("total_steps",), choices=closed)
+
+
+def _add_eval_parser(sub) -> None:
+    e = sub.add_parser("eval", help="evaluate a saved model (and record videos)",
+                       description="Load a model (a model.pt, or a run's --out holding one), "
+                                   "play --episodes evaluation episodes and print the mean "
+                                   "return (and the success rate on MetaWorld). With --video, "
+                                   "record every episode as MP4 (needs MoviePy: pip install "
+                                   "'distalign[video]').")
+    e.add_argument("--model", required=True, type=Path, help="model file or run directory")
+    e.add_argument("--env", default=None,
+                   help="environment (default: the one it was trained on): an id as in train "
+                        "(LunarLander-v3, atari:Pong:noops, ...) or metaworld:<task>")
+    e.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="environment keyword argument (default: the training run's)")
+    e.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
+    e.add_argument("--seed", type=seed_arg, default=None,
+                   help=f"seed of the evaluation environment, {SEED_HELP} (default: the "
+                        "model's seed + 10,000, as train's final evaluation)")
+    e.add_argument("--video", type=Path, default=None, metavar="DIR",
+                   help="record every episode into DIR (LunarLander, Atari, MetaWorld, "
+                        "classic control)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from distalign.distributional.config import ALGORITHMS, PRESETS
-    from distalign.rundir import add_out_arguments
-
-    parser = _Parser(prog="distalign", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"distalign {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    t = sub.add_parser("train", help="train one learner on one environment",
-                       description="Train one run and write config.json, metrics.csv, "
-                                   "results.json and table.md into --out.")
-    t.add_argument("--algo", required=True, help="algorithm: " + ", ".join(ALGORITHMS))
-    t.add_argument("--env", required=True,
-                   help="nchain, LunarLander-v3, minatar:<game>, atari:<Game>:<noops|sticky> "
-                        "or any registered gymnasium id with a discrete action space")
-    t.add_argument("--steps", type=int, required=True, help="agent steps to train")
-    t.add_argument("--seed", type=seed_arg, default=0,
-                   help=f"random seed, {SEED_HELP} (default 0)")
-    add_out_arguments(t)
-    t.add_argument("--preset", default=None, choices=sorted(PRESETS),
-                   help="hyperparameter preset (Table A.1 column); default: the "
-                        "environment's (atari for atari:, minatar for minatar:, lunarlander "
-                        "for LunarLander-v3), the N-Chain column otherwise")
-    t.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
-                   help="environment keyword argument, VALUE parsed as JSON "
-                        "(e.g. right_modes=[8,10]); repeatable")
-    t.add_argument("--eval-interval", type=int, default=0,
-                   help="agent steps between evaluation rounds (0: only at the end)")
-    t.add_argument("--eval-episodes", type=int, default=10,
-                   help="episodes per evaluation round, epsilon_eval-greedy (default 10)")
-    t.add_argument("--checkpoint-interval", type=int, default=0,
-                   help="save a resumable checkpoint every this many steps (0: never); a "
-                        "rerun with the same --out resumes from it")
-    t.add_argument("--no-checkpoint-replay", action="store_true",
-                   help="leave the replay buffer out of checkpoints (Atari's 1M transitions "
-                        "are GBs); a resumed run then says so, starts with an empty buffer "
-                        "and refills start_steps transitions before learning again")
-    t.add_argument("--threads", type=int, default=1,
-                   help="torch intra-op threads (default 1: the models are small and extra "
-                        f"threads mostly spin; raise it for big networks; at most {MAX_THREADS})")
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_agent_options(t)
-
     from distalign.lsvi.config import ALGORITHMS as LSVI_ALGORITHMS
     from distalign.lsvi.config import LSVIConfig
+    from distalign.rundir import add_out_arguments
+
+    parser = Parser(prog="distalign", description=DESCRIPTION, epilog=EPILOG,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"distalign {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser,
+                                metavar="COMMAND")
+
+    add_train_parser(sub)
+    _add_fit_parser(sub)
+    _add_online_parser(sub)
+    _add_eval_parser(sub)
 
     v = sub.add_parser("lsvi", help="run one chapter-4 learner on an exact episodic MDP",
                        description="Play K episodes and write the exact regret (config.json, "
                                    "metrics.csv, results.json, table.md) into --out.")
-    v.add_argument("--algo", required=True, help="learner: " + ", ".join(LSVI_ALGORITHMS))
-    v.add_argument("--mdp", required=True,
-                   help="riverswim, random, linear or hard-linear")
+    v.add_argument("--algo", required=True, choices=list(LSVI_ALGORITHMS),
+                   help="learner (distalign list describes each)")
+    v.add_argument("--mdp", required=True, choices=list(MDPS), help="MDP generator")
     v.add_argument("--horizon", type=int, required=True, help="horizon H")
     v.add_argument("--episodes", type=int, required=True, help="episodes K")
     v.add_argument("--seed", type=seed_arg, default=0,
@@ -187,19 +236,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="generator keyword argument, VALUE parsed as JSON (e.g. S=8); "
                         "repeatable")
     add_out_arguments(v)
-    _add_config_options(v, LSVIConfig, "learner hyperparameters")
+    add_config_options(v, LSVIConfig, "learner hyperparameters",
+                       choices={"features": ("auto", "onehot", "own"),
+                                "projection": ("sequential", "nearest")})
 
     d = sub.add_parser("data", help="generate a dataset (data metaworld ...)",
                        description="Generate an offline preference dataset with exact policy "
                                    "labels: OUT/dataset.npz, OUT/results.json, OUT/config.json")
-    d.add_argument("source", help="dataset source: metaworld")
+    d.add_argument("source", choices=["metaworld"], help="dataset source")
     d.add_argument("--task", required=True, help="bin-picking, button-press, door-open, "
                                                  "drawer-open, plate-slide or sweep-into")
-    d.add_argument("--kind", default="homogeneous", help="homogeneous or heterogeneous")
-    d.add_argument("--pairing", default="dense", help="dense (pairs on the fly) or sparse")
+    d.add_argument("--kind", default="homogeneous", choices=["homogeneous", "heterogeneous"],
+                   help="behaviour mix (default homogeneous)")
+    d.add_argument("--pairing", default="dense", choices=["dense", "sparse"],
+                   help="dense (pairs on the fly) or sparse (default dense)")
     d.add_argument("--segments", type=int, required=True, help="number of 64-step segments")
     d.add_argument("--labels", default="deterministic",
-                   help="sparse labels: deterministic, bt-soft or bt-sample")
+                   choices=["deterministic", "bt-soft", "bt-sample"],
+                   help="sparse labels (default deterministic)")
     d.add_argument("--sigma-p20", type=finite_float, default=None,
                    help="parameter (bias or noise) of the ~20%%-success behaviour "
                         "(default: calibrate)")
@@ -209,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episodes per calibration evaluation (default 20)")
     d.add_argument("--segments-per-episode", type=int, default=4)
     d.add_argument("--behaviour", default="goal-biased",
+                   choices=["goal-biased", "biased", "noisy"],
                    help="goal-biased (the expert aims at object/goal positions displaced by "
                         "up to b metres, a fixed function of the goal, noise 0.3; default), "
                         "biased (the same with a random per-episode displacement) or noisy "
@@ -222,14 +277,15 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reproduce", help="reproduce a study of the dissertation",
                        description="Studies: " + "; ".join(f"{k}: {v[2]}"
                                                             for k, v in STUDIES.items()))
-    r.add_argument("study", help="study name: " + ", ".join(STUDIES))
+    r.add_argument("study", choices=list(STUDIES), metavar="STUDY",
+                   help="study name: " + ", ".join(STUDIES))
     r.add_argument("--preset", default="quick",
                    help="smoke (seconds), quick (minutes on 2 cores) or paper (default quick)")
     add_out_arguments(r)
     r.add_argument("--workers", type=int, default=None,
                    help="worker processes (default: min(2, CPU count))")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
-    r.add_argument("--protocol", default=None,
+    r.add_argument("--protocol", default=None, choices=["noops", "sticky"],
                    help="atari: noops (30 no-op starts, DQN-Zoo) or sticky (p = 0.25, "
                         "Dopamine); default: the preset's (noops)")
     r.add_argument("--games", default=None,
@@ -243,102 +299,61 @@ def build_parser() -> argparse.ArgumentParser:
     from distalign.experiments.sweep import add_sweep_parser
 
     add_sweep_parser(sub)
+    from distalign.label.cli import add_label_parser
+
+    add_label_parser(sub)
     sub.add_parser("list", help="list algorithms, studies and presets")
     return parser
 
 
-def _parse_env_args(items: list[str], flag: str = "--env-arg") -> dict:
-    out = {}
-    for item in items:
-        require("=" in item, f"{flag} expects KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+def cmd_fit(args: argparse.Namespace) -> int:
+    from distalign.api.runs import run_fit
+
+    labeler = None
+    if args.labeler is not None or args.label_rule is not None:
+        labeler = {"scorer": args.labeler or "regret", "kind": args.label_rule or
+                   "deterministic"}
+    res = run_fit(args.algo, args.data, args.out, seed=args.seed,
+                  overrides=config_overrides(args), labeler=labeler, overwrite=args.overwrite)
+    print(res["table_md"], end="")
+    return 0
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    from distalign.distributional.config import PRESETS, AgentConfig
-    from distalign.distributional.trainer import eval_seed, evaluate, preflight_train, train
-    from distalign.envs.make import NCHAIN_NAMES, default_preset
-    from distalign.integrity import config_hash
-    from distalign.io import read_json, write_config, write_csv, write_json
-    from distalign.rundir import RunDir
+def _teacher(items: list[str], flag: str = "--teacher") -> dict:
+    """``--teacher KEY=VALUE`` pairs, checked against TeacherConfig (one line each)."""
+    from distalign.preference.teacher import TeacherConfig
 
-    require(args.steps >= 1, f"--steps must be >= 1, got {args.steps}")
-    require(1 <= args.threads <= MAX_THREADS,
-            f"--threads must be in 1..{MAX_THREADS}, got {args.threads}")
-    import torch
-
-    torch.set_num_threads(args.threads)
-    require(args.eval_episodes >= 1, "--eval-episodes must be >= 1")
-    require(args.eval_interval >= 0 and args.checkpoint_interval >= 0,
-            "--eval-interval and --checkpoint-interval must be >= 0")
-    preset = args.preset or default_preset(args.env)
-    values = dict(PRESETS[preset])
-    for key, value in vars(args).items():
-        if key.startswith("cfg_") and value is not None:
-            values[key[4:]] = value
-    cfg = AgentConfig(algo=args.algo, **values)
-    env_kwargs = _parse_env_args(args.env_arg)
-    if args.env in NCHAIN_NAMES and isinstance(env_kwargs.get("right_modes"), list):
-        env_kwargs["right_modes"] = tuple(env_kwargs["right_modes"])  # else NChainSpec refuses
-    out: Path = args.out
-    record = {"command": "train", "algo": args.algo, "env": args.env, "steps": args.steps,
-              "seed": args.seed, "preset": preset, "env_kwargs": env_kwargs,
-              "agent": cfg.to_dict()}
-    # environment options, seeds, batch vs replay and the memory estimate, before --out exists
-    preflight_train([cfg], args.env, [args.seed], args.steps, [env_kwargs],
-                    checkpoint=args.checkpoint_interval > 0,
-                    checkpoint_replay=not args.no_checkpoint_replay)
-    with RunDir(out, "train", record, overwrite=args.overwrite):
-        ckpt = out / "checkpoint.pt" if args.checkpoint_interval else None
-        if ckpt is not None and ckpt.exists():
-            prev = read_json(out / "config.json") if (out / "config.json").exists() else {}
-            same = {k: prev.get(k) for k in record} == json.loads(json.dumps(record))
-            require(same, f"{out} holds a checkpoint of a different run; use another --out")
-        write_config(out, record)
-        t0 = time.perf_counter()
-        agent, log = train([cfg], args.env, [args.seed], args.steps, [env_kwargs],
-                           eval_interval=args.eval_interval, eval_episodes=args.eval_episodes,
-                           progress=not args.quiet, label=f"{args.algo} on {args.env}",
-                           checkpoint=ckpt, checkpoint_interval=args.checkpoint_interval,
-                           checkpoint_replay=not args.no_checkpoint_replay,
-                           config_hash=config_hash(record))
-        wall = time.perf_counter() - t0
-        final = log.evals[-1][1][0] if log.evals else float(
-            evaluate(agent, args.env, [eval_seed(args.seed)], [env_kwargs], args.eval_episodes)[0])
-        rows = [{"step": s, "loss": v} for s, v in log.losses]
-        rows += [{"step": s, "episode_return": ret} for s, ret in log.episodes[0]]
-        rows += [{"step": s, "eval_return": v[0]} for s, v in log.evals]
-        rows.sort(key=lambda r: r["step"])
-        write_csv(out / "metrics.csv", rows, ["step", "loss", "episode_return", "eval_return"])
-        returns = [ret for _, ret in log.episodes[0]]
-        results = {"algo": args.algo, "env": args.env, "steps": args.steps, "seed": args.seed,
-                   "final_eval_return": final, "eval_episodes": args.eval_episodes,
-                   "best_eval_return": max([v[0] for _, v in log.evals], default=final),
-                   "train_episodes": len(returns),
-                   "last10_train_return": sum(returns[-10:]) / max(1, len(returns[-10:])),
-                   "wall_seconds": wall, "agent_steps_per_second": args.steps / max(log.seconds,
-                                                                                     1e-9)}
-        write_json(out / "results.json", results)
-        return _one_row_table(out, ("algo", "env", "steps", "final eval return",
-                                    "best eval return", "steps/s"),
-                              (args.algo, args.env, args.steps, f"{final:.2f}",
-                               f"{results['best_eval_return']:.2f}",
-                               f"{results['agent_steps_per_second']:.0f}"))
+    teacher = parse_pairs(items, flag)
+    fields = set(TeacherConfig.__dataclass_fields__)
+    unknown = sorted(set(teacher) - fields)
+    require(not unknown, f"unknown teacher parameter {(unknown or [''])[0]!r}; choose "
+                         f"from {', '.join(sorted(fields))}")
+    try:
+        TeacherConfig(**teacher)
+    except TypeError as e:
+        raise UserError(f"bad --teacher value: {e}") from None
+    return teacher
 
 
-def _one_row_table(out: Path, header: tuple, row: tuple) -> int:
-    """``table.md`` of a single run (printed too); returns the exit status 0."""
-    from distalign.io import write_text
+def cmd_online(args: argparse.Namespace) -> int:
+    from distalign.api.runs import run_online
 
-    table = ("| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n| "
-             + " | ".join(map(str, row)) + " |\n")
-    write_text(Path(out) / "table.md", table)
-    print(table, end="")
+    res = run_online(args.online_algo, args.task, args.steps, args.out, seed=args.seed,
+                     teacher=_teacher(args.teacher), overrides=config_overrides(args),
+                     checkpoint=args.checkpoint, overwrite=args.overwrite)
+    print(res["table_md"], end="")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from distalign.api.runs import run_eval
+
+    res = run_eval(args.model, args.env, args.episodes, seed=args.seed,
+                   env_kwargs=parse_pairs(args.env_arg, "--env-arg") or None,
+                   video=args.video)
+    print(res["table_md"], end="")
+    if res.get("videos"):
+        print(f"wrote {len(res['videos'])} video(s) into {args.video}/")
     return 0
 
 
@@ -354,9 +369,8 @@ def cmd_lsvi(args: argparse.Namespace) -> int:
 
     require(args.episodes >= 1, f"--episodes must be >= 1, got {args.episodes}")
     require(args.horizon >= 1, f"--horizon must be >= 1, got {args.horizon}")
-    overrides = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg_") and v is not None}
-    cfg = LSVIConfig(algo=args.algo, **overrides)
-    mdp_kwargs = _parse_env_args(args.mdp_arg, "--mdp-arg")
+    cfg = LSVIConfig(algo=args.algo, **config_overrides(args))
+    mdp_kwargs = parse_pairs(args.mdp_arg, "--mdp-arg")
     mdp = make_mdp(args.mdp, args.horizon, np.random.default_rng(args.mdp_seed), **mdp_kwargs)
     check_run(mdp, cfg, args.episodes, args.seed, {"metrics rows": 500 * args.episodes})
     out = Path(args.out)
@@ -376,10 +390,12 @@ def cmd_lsvi(args: argparse.Namespace) -> int:
                    "seconds": r["seconds"], "episodes_per_second": args.episodes / r["seconds"],
                    **{k: v for k, v in r.items() if k.startswith("moment_vectors")}}
         write_json(out / "results.json", results)
-        return _one_row_table(out, ("learner", "MDP", "K", "Reg(K)", "log-log slope", "episodes/s"),
-                              (cfg.algo, args.mdp, args.episodes, f"{cum[-1]:.2f}",
-                               f"{results['loglog_slope']:.2f}",
-                               f"{results['episodes_per_second']:.0f}"))
+        print(one_row_table(out, ("learner", "MDP", "K", "Reg(K)", "log-log slope",
+                                  "episodes/s"),
+                            (cfg.algo, args.mdp, args.episodes, f"{cum[-1]:.2f}",
+                             f"{results['loglog_slope']:.2f}",
+                             f"{results['episodes_per_second']:.0f}")), end="")
+        return 0
 
 
 def cmd_data(args: argparse.Namespace) -> int:
@@ -429,18 +445,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         extra = {"overrides": {"protocol": args.protocol, "games": games}}
     if args.teacher:
         require(args.study == "ppl-online", f"--teacher applies to ppl-online, not {args.study}")
-        from distalign.preference.teacher import TeacherConfig
-
-        teacher = _parse_env_args(args.teacher, "--teacher")
-        fields = set(TeacherConfig.__dataclass_fields__)
-        unknown = sorted(set(teacher) - fields)
-        require(not unknown, f"unknown teacher parameter {(unknown or [''])[0]!r}; choose "
-                             f"from {', '.join(sorted(fields))}")
-        try:
-            TeacherConfig(**teacher)
-        except TypeError as e:
-            raise UserError(f"bad --teacher value: {e}") from None
-        extra = {"overrides": {"teacher": teacher}}
+        extra = {"overrides": {"teacher": _teacher(args.teacher)}}
     from distalign.rundir import RunDir
 
     t0 = time.perf_counter()
@@ -470,34 +475,26 @@ def cmd_list(_: argparse.Namespace) -> int:
     print("environments: nchain, LunarLander-v3, minatar:<asterix|breakout|freeway|seaquest|"
           "space_invaders>, atari:<Game>:<noops|sticky> (55 games of Table A.2), or any "
           "gymnasium id with a discrete action space")
-    print("MDPs (distalign lsvi --mdp): riverswim, random, linear, hard-linear")
+    print("MDPs (distalign lsvi --mdp): " + ", ".join(MDPS))
+    from distalign.api.preference import FIT_ALGOS
+
+    print("offline preference learners (distalign fit --algo): " + ", ".join(FIT_ALGOS))
+    print("online preference learners (distalign online): ppl, pebble")
+    print("Python classes (from distalign import ...): PQR, QRDQN, DLTV, PDLTV, IQN; BC, SFT, "
+          "CPL, DPO, PPL, PIQL, OnlinePPL, PEBBLE; SFLSVI, LSVIUCB, UCBVI; evaluate, load")
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        from distalign.experiments.sweep import cmd_sweep
+    from distalign.experiments.sweep import cmd_sweep
+    from distalign.label.cli import cmd_label
 
-        return {"train": cmd_train, "lsvi": cmd_lsvi, "data": cmd_data,
-                "reproduce": cmd_reproduce, "sweep": cmd_sweep,
-                "list": cmd_list}[args.command](args)
-    except UserError as e:
-        print(f"distalign: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("distalign: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # output piped into head & co.: not an error
-        import os
-
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-    except OSError as e:  # last resort: a fault no writer turned into an OutputError
-        where = f"{e.filename}: " if e.filename is not None else ""
-        print(f"distalign: error: {where}{e.strerror or e}", file=sys.stderr)
-        return 2
+    commands = {"train": cmd_train, "fit": cmd_fit, "online": cmd_online, "eval": cmd_eval,
+                "lsvi": cmd_lsvi, "data": cmd_data, "reproduce": cmd_reproduce,
+                "sweep": cmd_sweep, "list": cmd_list, "label": cmd_label}
+    return run_command(commands[args.command], args)
 
 
 if __name__ == "__main__":

@@ -5,8 +5,9 @@ algorithm, the hyperparameter values to cross (Table A.1's c grid for dltv / pdl
 pqr, ...). Keys under ``"*"`` apply to every algorithm; keys under an algorithm's name only to
 it, so a c grid is never multiplied into PQR's runs. :func:`expand` turns the grid into
 :class:`Trial` s, each one exact ``distalign train`` command line writing into
-``OUT/trials/<id>``. :func:`run_sweep` runs the unfinished ones as Ray tasks that call
-``distalign.cli.main`` in the worker, so a trial is what a user would run by hand: it validates
+``OUT/trials/<id>``. :func:`run_sweep` runs the unfinished ones as Ray tasks that parse the
+trial's command line with train's own parser and run it by the library function the CLI calls
+(:func:`distalign.api.runs.run_train`), so a trial is what a user would run by hand: it validates
 its own hyperparameters (a bad value fails that trial, with its one-line error, and not the
 sweep) and resumes from its own checkpoint when ``checkpoint_interval`` > 0. Finished trials
 (``results.json`` present, ``config.json`` agreeing with the trial) are skipped on a rerun.
@@ -45,6 +46,7 @@ from typing import Any
 
 from distalign.errors import UserError, require
 from distalign.io import read_json, write_csv, write_json, write_text
+from distalign.options import coerce_value, option_text
 from distalign.validation import check_config, check_seed, finite_float
 
 RAY_MISSING = "the sweep engine needs Ray: pip install 'distalign[sweep]'"
@@ -81,30 +83,11 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def _coerce(f: dataclasses.Field, value: Any, where: str) -> Any:
-    """A JSON value as the Python type of AgentConfig field ``f`` (what train's parser would
-    produce), so ids, argv and the resume comparison agree however the number was written."""
-    t = str(f.type)
-    if "tuple" in t:
-        ok = isinstance(value, (list, tuple)) and len(value) > 0 and all(map(_is_int, value))
-        require(ok, f"{where}: expected a non-empty list of ints, got {value!r}")
-        return tuple(value)
-    if t == "bool":
-        require(isinstance(value, bool), f"{where}: expected true or false, got {value!r}")
-        return value
-    if t == "int":
-        require(_is_int(value), f"{where}: expected an int, got {value!r}")
-        return value
-    if t == "float":
-        ok = (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
-        require(ok, f"{where}: expected a finite number, got {value!r}")
-        return float(value)
-    if t == "str":
-        require(isinstance(value, str), f"{where}: expected a string, got {value!r}")
-        return value
-    ok = isinstance(value, (str, int, float)) and not isinstance(value, bool)
-    require(ok, f"{where}: expected a number or string, got {value!r}")
-    return value
+# A grid value as the Python type of its AgentConfig field (what train's option parser would
+# produce), so ids, argv and the resume comparison agree however the number was written; and
+# a value as train's option text. Both are the CLI generator's own (distalign.options).
+_coerce = coerce_value
+_argv_value = option_text
 
 
 def _str_list(value: Any, key: str) -> tuple[str, ...]:
@@ -298,17 +281,6 @@ def load_grid(path: str | Path) -> Grid:
         raise UserError(f"{path}: {e}") from None
 
 
-def _argv_value(v: Any) -> str:
-    """A value as train's option parser reads it back exactly."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, tuple):
-        return ",".join(map(str, v))
-    if isinstance(v, float):
-        return str(int(v)) if v.is_integer() and abs(v) < 1e15 else repr(v)
-    return str(v)
-
-
 def _id_value(v: Any) -> str:
     """A value as a short, readable piece of a file name (the hash disambiguates)."""
     if isinstance(v, bool):
@@ -437,22 +409,41 @@ def _error_line(stderr: str, code: int) -> str:
     return lines[-1] if lines else f"exit status {code}"
 
 
+def _trial_parser() -> argparse.ArgumentParser:
+    """``distalign`` with its ``train`` subcommand only: what a trial's argv is."""
+    from distalign.api.runs import add_train_parser
+    from distalign.options import Parser
+
+    parser = Parser(prog="distalign")
+    add_train_parser(parser.add_subparsers(dest="command", required=True, parser_class=Parser))
+    return parser
+
+
+def _run_train_argv(argv: list[str]) -> int:
+    """``distalign train <argv[1:]>``, by the library function the CLI calls."""
+    from distalign.api.runs import cmd_train
+    from distalign.options import run_command
+
+    return run_command(cmd_train, _trial_parser().parse_args(argv))
+
+
 def run_trial(argv: Sequence[str]) -> dict[str, Any]:
-    """Run ``distalign <argv>`` in this process and report how it ended; never raises.
+    """Run the ``distalign train`` command line ``argv`` in this process and report how it
+    ended; never raises.
 
-    A plain function (Ray wraps it) so tests and other schedulers can call it directly. Its
-    stdout/stderr are captured, so workers stay silent and a failure comes back as the exit
-    code and the one error line the user would have seen (plus the traceback for a bug).
+    A plain function (Ray wraps it) so tests and other schedulers can call it directly. The
+    argv is parsed by train's own parser and run by :func:`distalign.api.runs.run_train`, as
+    the CLI does (the sweep does not import the CLI). Its stdout/stderr are captured, so
+    workers stay silent and a failure comes back as the exit code and the one error line the
+    user would have seen (plus the traceback for a bug).
     """
-    from distalign.cli import main
-
     argv = [str(a) for a in argv]
     err, outbuf = io.StringIO(), io.StringIO()
     tb = None
     t0 = time.perf_counter()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(outbuf):
         try:
-            code = main(argv)
+            code = _run_train_argv(argv)
         except SystemExit as e:  # argparse errors exit 2 with their message on stderr
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
             if isinstance(e.code, str):
