@@ -46,6 +46,7 @@ Choices where the text is silent or ambiguous (each a config field):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections import deque
@@ -59,7 +60,7 @@ import torch
 from distalign.errors import require
 from distalign.preference import losses as L
 from distalign.preference.gaussian import GaussianPolicy
-from distalign.preference.teacher import TeacherConfig, teacher_answers
+from distalign.preference.teacher import TeacherAnswers, TeacherConfig, teacher_answers
 from distalign.validation import check_config, check_seed
 
 RANKS = ("high-regret", "low-regret", "none")
@@ -260,12 +261,16 @@ def n_parameters(module: torch.nn.Module) -> int:
 
 def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, seed: int,
                      on_eval: Callable[[int, GaussianPolicy], None] | None = None,
-                     checkpoint: Path | None = None) -> dict:
+                     checkpoint: Path | None = None,
+                     labels: Callable[..., TeacherAnswers] | None = None) -> dict:
     """Run online PPL on a MetaWorld task from scratch; returns curves and counters.
 
     ``on_eval(env_step, policy)`` is called every ``eval_every`` environment steps (at phase
     ends; ``policy.act(obs)`` is the mean action). With ``checkpoint`` the whole state is saved
     atomically every ``checkpoint_every`` steps and a rerun continues from it.
+    ``labels(terms_first, terms_second, rng, scale=, telescoped=)`` replaces the in-process
+    teacher (default ``teacher_answers(teacher, ...)``), e.g. by
+    :class:`distalign.label.client.ServerLabels`, which asks the label server.
 
     Returns ``env_steps``, ``eval_steps``, ``feedback`` (queries asked by each evaluation),
     ``heldout_accuracy`` (per phase: accuracy of the policy's PPL logits on that phase's new
@@ -321,8 +326,9 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
             second = _take(other["windows"], choose_other(len(other["windows"]["terms"]), n,
                                                           rng))
             scale = float(np.abs(windows["terms"].sum(1)).mean())
-            ans = teacher_answers(teacher, first["terms"], second["terms"], rng, scale=scale,
-                                  telescoped=cfg.scorer == "advantage")
+            ask = labels or functools.partial(teacher_answers, teacher)
+            ans = ask(first["terms"], second["terms"], rng, scale=scale,
+                      telescoped=cfg.scorer == "advantage")
             st["feedback"] += n
             if ans.kept.any():
                 before = len(store)

@@ -1,0 +1,109 @@
+"""The answer store: WAL, migrations, idempotent answers, hashed tokens."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pytest
+
+from distalign.errors import UserError
+
+from .conftest import need_extra
+
+need_extra()
+
+from distalign.label.queries import load_queries  # noqa: E402
+from distalign.label.store import SCHEMA_VERSION, Conflict, Store  # noqa: E402
+
+
+def test_sqlite_runs_in_wal_mode_with_the_current_schema(tmp_path):
+    s = Store(tmp_path / "l.sqlite")
+    assert s.journal_mode() == "wal" and s.version == SCHEMA_VERSION
+    assert s.get_meta("schema_version") == str(SCHEMA_VERSION)
+
+
+def test_a_version_1_database_is_migrated_and_keeps_its_answers(tmp_path, qdir):
+    qset = load_queries(qdir)
+    db = tmp_path / "old.sqlite"
+    old = Store(db, upto=1)
+    assert old.version == 1
+    cols = {r[1] for r in sqlite3.connect(db).execute("PRAGMA table_info(queries)")}
+    assert "batch_id" not in cols
+    old.bind_queries(qset.digest, qset.queries)
+    a = old.local_annotator()
+    old.consent(a.id)
+    raw = sqlite3.connect(db)
+    raw.execute("INSERT INTO answers (query_id, annotator_id, answer, swapped, received_at, "
+                "played_left, played_right, client_id) VALUES ('q00001', ?, 'left', 0, 1.0, "
+                "1, 1, 'abcdefgh')", (a.id,))
+    raw.commit()
+    raw.close()
+    old.close()
+    new = Store(db)
+    assert new.version == SCHEMA_VERSION
+    assert [r["query_id"] for r in new.answers()] == ["q00001"]
+    bid = new.add_batch([{"terms_first": [1.0], "terms_second": [0.0]}], None)
+    assert new.open_batches() == [bid]
+
+
+def test_a_newer_or_foreign_database_is_refused(tmp_path):
+    db = tmp_path / "l.sqlite"
+    Store(db).close()
+    c = sqlite3.connect(db)
+    c.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    c.commit()
+    c.close()
+    with pytest.raises(UserError, match="newer than this distalign"):
+        Store(db)
+    foreign = tmp_path / "f.sqlite"
+    c = sqlite3.connect(foreign)
+    c.execute("CREATE TABLE t (x)")
+    c.commit()
+    c.close()
+    with pytest.raises(UserError, match="not a label database"):
+        Store(foreign)
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"not a database at all" * 100)
+    with pytest.raises(UserError):
+        Store(junk)
+
+
+def test_a_retried_answer_is_stored_once_and_a_second_answer_refused(tmp_path, qdir):
+    qset = load_queries(qdir)
+    s = Store(tmp_path / "l.sqlite")
+    s.bind_queries(qset.digest, qset.queries)
+    a = s.local_annotator()
+    first = s.record_answer(a.id, "q00002", "right", "client-0001")
+    assert first[1] is False
+    assert s.record_answer(a.id, "q00002", "right", "client-0001") == (first[0], True)
+    with pytest.raises(Conflict, match="answered already"):
+        s.record_answer(a.id, "q00002", "left", "client-0002")
+    with pytest.raises(Conflict, match="was used for query"):
+        s.record_answer(a.id, "q00003", "left", "client-0001")
+    with pytest.raises(UserError, match="answer must be one of"):
+        s.record_answer(a.id, "q00004", "maybe", "client-0003")
+    assert s.count_answers() == 1
+
+
+def test_tokens_are_stored_hashed(tmp_path):
+    db = tmp_path / "l.sqlite"
+    s = Store(db)
+    token = s.add_annotator("alice", "human")
+    assert s.annotator_by_token(token).name == "alice"
+    assert s.annotator_by_token(token + "x") is None
+    s.close()
+    blob = b"".join(p.read_bytes() for p in tmp_path.iterdir())
+    assert token.encode() not in blob
+    with pytest.raises(UserError, match="exists already"):
+        Store(db).add_annotator("alice")
+    with pytest.raises(UserError, match="role"):
+        Store(db).add_annotator("bob", "root")
+
+
+def test_a_database_is_tied_to_one_query_folder(tmp_path, qdir):
+    qset = load_queries(qdir)
+    s = Store(tmp_path / "l.sqlite")
+    s.bind_queries(qset.digest, qset.queries)
+    s.bind_queries(qset.digest, qset.queries)  # the same folder again: fine
+    with pytest.raises(UserError, match="another query folder"):
+        s.bind_queries("0" * 64, qset.queries)
