@@ -205,7 +205,7 @@ class PEBBLE(_OnlineModel):
 
     @classmethod
     def _from_file(cls, mf: ModelFile) -> PEBBLE:
-        from distalign.preference.pebble import SquashedGaussianActor
+        from distalign.preference.sac import SquashedGaussianActor
 
         meta = mf.meta
         cfg = config_from_dict(cls.CONFIG, meta["config"], "its config")

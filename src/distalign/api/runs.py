@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from distalign.errors import require
+from distalign.logger import LOGGERS
 from distalign.options import add_config_options, config_overrides, parse_pairs
 from distalign.validation import SEED_HELP, seed_arg
 
@@ -61,6 +62,7 @@ class TrainRun:
     threads: int = 1
     quiet: bool = False
     overwrite: bool = False
+    logger: str = "csv"  # distalign.logger.LOGGERS: csv, or tensorboard (CSV + event files)
 
 
 def run_train(run: TrainRun) -> dict[str, Any]:
@@ -74,9 +76,11 @@ def run_train(run: TrainRun) -> dict[str, Any]:
     from distalign.distributional.trainer import eval_seed, evaluate, preflight_train, train
     from distalign.envs.make import NCHAIN_NAMES, default_preset, make_run_envs
     from distalign.integrity import config_hash
-    from distalign.io import read_json, write_config, write_csv, write_json
+    from distalign.io import read_json, write_config, write_json
+    from distalign.logger import check_logger, make_logger
     from distalign.rundir import RunDir
 
+    check_logger(run.logger)
     require(run.steps >= 1, f"--steps must be >= 1, got {run.steps}")
     require(1 <= run.threads <= MAX_THREADS,
             f"--threads must be in 1..{MAX_THREADS}, got {run.threads}")
@@ -126,11 +130,15 @@ def run_train(run: TrainRun) -> dict[str, Any]:
         model = model_class(run.algo).from_agent(agent, 0, cfg, run.seed, *spaces, run.env,
                                                  env_kwargs, run.steps, log)
         model.save(out / MODEL_FILE)
-        rows = [{"step": s, "loss": v} for s, v in log.losses]
-        rows += [{"step": s, "episode_return": ret} for s, ret in log.episodes[0]]
-        rows += [{"step": s, "eval_return": v[0]} for s, v in log.evals]
-        rows.sort(key=lambda r: r["step"])
-        write_csv(out / "metrics.csv", rows, ["step", "loss", "episode_return", "eval_return"])
+        rows = [(s, {"loss": v}) for s, v in log.losses]
+        rows += [(s, {"episode_return": ret}) for s, ret in log.episodes[0]]
+        rows += [(s, {"eval_return": v[0]}) for s, v in log.evals]
+        rows.sort(key=lambda r: r[0])
+        metrics = make_logger(run.logger, out, "metrics.csv",
+                              ["loss", "episode_return", "eval_return"])
+        for step, values in rows:
+            metrics.log_scalars(step, values)
+        metrics.close()
         returns = [ret for _, ret in log.episodes[0]]
         results = {"algo": run.algo, "env": run.env, "steps": run.steps, "seed": run.seed,
                    "final_eval_return": final, "eval_episodes": run.eval_episodes,
@@ -195,6 +203,10 @@ def add_train_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
                    help="torch intra-op threads (default 1: the models are small and extra "
                         f"threads mostly spin; raise it for big networks; at most {MAX_THREADS})")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--logger", choices=LOGGERS, default="csv",
+                   help="where the training curves go: csv (metrics.csv, the default) or "
+                        "tensorboard (metrics.csv and event files in OUT/tensorboard/; needs "
+                        "pip install 'distalign[tensorboard]')")
     from distalign.distributional import config as C
     from distalign.distributional import networks
 
@@ -216,7 +228,8 @@ def train_run_from_args(args: argparse.Namespace) -> TrainRun:
                     eval_interval=args.eval_interval, eval_episodes=args.eval_episodes,
                     checkpoint_interval=args.checkpoint_interval,
                     checkpoint_replay=not args.no_checkpoint_replay, threads=args.threads,
-                    quiet=args.quiet, overwrite=args.overwrite)
+                    quiet=args.quiet, overwrite=args.overwrite,
+                    logger=getattr(args, "logger", "csv"))
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -1,46 +1,12 @@
 """Atari 2600 (ALE) environments with the evaluation protocol fixed explicitly.
 
-Chapter 3 reports PQR on 55 Atari games under two protocols (Sec. 3.3.3, Tables A.2/A.3):
-
-* ``"noops"`` -- the DQN-Zoo protocol behind Table A.2: each episode starts with a uniform
-  random number (1 to 30) of no-op *frames*, and actions are deterministic (no sticky
-  actions; the ``v4`` ids DQN-Zoo builds on).
-* ``"sticky"`` -- the Dopamine protocol behind Table A.3, proposed by Machado et al. 2018
-  ("Revisiting the Arcade Learning Environment", JAIR): no no-op starts, and at every
-  emulator frame the ALE repeats the previous action with probability 0.25 (the ``v0`` ids).
-
-Everything else is common to both: 4 frames per agent step (action repeat) with the maximum
-of the last two frames (against flicker), 84x84 grayscale screens (``cv2.INTER_AREA``),
-stacks of 4 screens, the minimal action set, episodes capped at 108,000 emulator frames
-(30 minutes, 27,000 agent steps) and reported as *truncated*, and rewards clipped to their
-sign for learning but raw for evaluation (the scores of the tables are raw game scores).
-
-Nothing is left to registry defaults (``ALE/<Game>-v5`` defaults to sticky actions and a
-frame skip inside the ALE, ``<Game>-v4`` to a random frame skip of 2-4): :func:`make_atari` builds
-``ale_py.env.AtariEnv`` directly with frame skip 1 and sets ``repeat_action_probability`` and
-``max_num_frames_per_episode`` from the :class:`AtariProtocol`, and gymnasium's
-``AtariPreprocessing``, ``FrameStackObservation`` and ``TransformReward`` do the rest.
-``AtariPreprocessing`` resizes with OpenCV, so ``opencv-python-headless`` must be installed.
-
-Reference data. :data:`GAMES_55`, :data:`REFERENCE_SCORES` (random and human scores, for
-:func:`human_normalized`) and :data:`REPORTED` (the published columns of Tables A.2 and A.3,
-as reported by the dissertation) are transcribed from the dissertation's appendix A.3. The
-RANDOM/HUMAN columns of Tables A.2, A.3 and A.4 disagree in four places:
-
-=========  ======  =========  =========  =========  =====================================
-game       column  Table A.2  Table A.3  Table A.4  kept (agrees with DQN-Zoo atari_data)
-=========  ======  =========  =========  =========  =====================================
-BeamRider  RANDOM      363.9      343.9      363.9      363.9
-Phoenix    HUMAN      7242.6     7245.6          --    7242.6
-Qbert      HUMAN     13450.0    13455.0    13455.0    13455.0
-Tennis     HUMAN        -8.3       -9.3       -8.3       -8.3
-=========  ======  =========  =========  =========  =====================================
-
-:data:`REFERENCE_SCORES` therefore follows Table A.2 except for Qbert's human score, where
-Table A.2 is the odd one out (13450.0 against 13455.0 in A.3 and A.4, and in the DQN-Zoo
-data the tables cite); the other three are slips in Table A.3. One published score looks
-like a typo too: Table A.2 gives PQR on Skiing as +9299.3, while every Skiing score is
-negative (Table A.3 has -9021.2); :data:`REPORTED` keeps the value as printed.
+:func:`make_atari` builds ``ale_py.env.AtariEnv`` with frame skip 1 and sets every protocol
+choice of an :class:`AtariProtocol` itself (``"noops"``: DQN-Zoo's, Table A.2; ``"sticky"``:
+Dopamine's / Machado et al. 2018's, Table A.3), so nothing is left to registry defaults.
+:data:`GAMES_55`, :data:`REFERENCE_SCORES` and :data:`REPORTED` are transcribed from
+appendix A.3, where the tables disagree in four RANDOM/HUMAN cells (which value is kept and
+why) and Table A.2's Skiing score is a likely typo kept as printed.
+The protocol, the reference data and those choices: docs/environments.md#atari.
 """
 
 from __future__ import annotations
@@ -578,7 +544,7 @@ GAMES_55: tuple[str, ...] = tuple(_ROWS_A2)
 
 _CAMEL_BY_KEY = {_key(g): g for g in GAMES_55}
 
-#: RANDOM and HUMAN columns as printed in each table (see the module docstring for where
+#: RANDOM and HUMAN columns as printed in each table (see docs/environments.md#atari for where
 #: they disagree).
 PRINTED_REFERENCE: dict[str, dict[str, tuple[float, float]]] = {
     "A.2": {g: (r[0], r[1]) for g, r in _ROWS_A2.items()},
@@ -586,7 +552,7 @@ PRINTED_REFERENCE: dict[str, dict[str, tuple[float, float]]] = {
 }
 
 #: (random, human) per game: Table A.2, with Qbert's human score 13455.0 from Tables A.3/A.4
-#: (Table A.2's 13450.0 is the one disagreeing value; module docstring).
+#: (Table A.2's 13450.0 is the one disagreeing value; docs/environments.md#atari).
 REFERENCE_SCORES: dict[str, tuple[float, float]] = {
     **PRINTED_REFERENCE["A.2"], "Qbert": (163.9, 13455.0)}
 

@@ -1,56 +1,12 @@
 """MinAtar (Young & Tian 2019) as gymnasium environments: the CPU-scale stand-in for Atari.
 
-MinAtar re-implements five Atari games on a 10x10 grid with one binary channel per object
-kind (K. Young and T. Tian, "MinAtar: An Atari-Inspired Testbed for Thorough and
-Reproducible Reinforcement Learning Experiments", arXiv:1903.03176, 2019). It keeps the
-features of the Atari protocol that matter for distributional RL (stochastic dynamics,
-sticky actions, sparse rewards) at a cost that fits the CPU budget of this project, so the
-dissertation's Atari comparisons (Sec. 3.3.3, Table 3.2, Table A.2) are reproduced *in
-shape* on these five games rather than on ALE.
-
-The environments are built directly on ``minatar.Environment``, not on MinAtar's own gym
-registration (``minatar.gym``), so that every protocol choice below is fixed here and cannot
-change with a MinAtar release.
-
-Protocol (each is an argument of :func:`make_minatar`; the default is given first):
-
-* **Sticky actions**, ``sticky_action_prob=0.1``: with this probability the action MinAtar
-  executes is the previous executed one instead of the agent's (MinAtar's default and the
-  setting of Young & Tian's baselines; Machado et al. 2018 use 0.25 on ALE). The stickiness
-  is drawn by MinAtar itself (``Environment.act``), from the same random stream as the game.
-  Deviation from MinAtar: the remembered action is reset to 0 (no-op) at every
-  :meth:`MinAtarEnv.reset`, as ALE does at a game reset; MinAtar carries it over from the
-  previous episode, which would make an episode depend on the one before it and break
-  ``reset(seed=...)`` reproducibility. It only matters for the first step of an episode.
-* **Difficulty ramping**, ``difficulty_ramping=True``: MinAtar's default; Asterix, Seaquest
-  and Space Invaders speed up as the episode goes on (Breakout and Freeway ignore it).
-* **Action set**: the full 6 actions (no-op, left, up, right, down, fire) by default, as in
-  Young & Tian's baselines; ``minimal_action_set=True`` exposes only the game's own minimal
-  set (e.g. 3 actions in Breakout), mapped onto MinAtar's action indices.
-* **Episode cap**, ``max_episode_steps=100_000``: MinAtar has none of its own (Breakout, for
-  one, can go on forever under a good policy), but evaluation loops must end. An episode
-  still running after this many agent steps is reported as **truncated** (not terminated),
-  so learners keep bootstrapping through it; termination wins when both happen on the same
-  step. 100_000 steps is far beyond the episodes a 5M-step training budget produces, so it
-  should rarely bind; ``None`` removes the cap (MinAtar's own behaviour).
-* **Freeway's timer**: Freeway ends after 2500 steps by an internal timer that the
-  observation does not show. MinAtar reports it as terminal, and so do we
-  (``terminated=True``), as in Young & Tian's baselines; it is part of the game, not a cap.
-* **Observations**: channels-first ``(C, 10, 10)`` arrays of ``uint8`` 0/1 (MinAtar's state
-  is ``(10, 10, C)`` bool); the learner converts them to float. C is 4 (Asterix, Breakout),
-  7 (Freeway), 10 (Seaquest) or 6 (Space Invaders).
-* **Rewards and info**: MinAtar's rewards unchanged (float); ``info`` is empty.
-* **Seeding**: MinAtar draws all of its randomness (game and stickiness) from one
-  ``numpy.random.RandomState``, seeded through ``Environment.seed``. ``make_minatar(game,
-  seed)`` seeds it with ``seed`` (so the first ``reset()`` already is reproducible, and equals
-  MinAtar's own ``Environment(game); env.seed(seed)`` stream), and ``reset(seed=s)`` reseeds
-  it with ``s``; ``reset()`` without a seed continues the stream. Seeds are integers in
-  [0, 2**32), the range ``RandomState`` accepts.
-
-:func:`make_minatar_vector` stacks one environment per seed into a gymnasium
-``SyncVectorEnv`` with same-step autoreset, the contract of :mod:`distalign.envs.nchain`:
-a step that ends an episode returns the reset observation and keeps the true last one in
-``info["final_obs"]`` (masked by ``info["_final_obs"]``).
+Built directly on ``minatar.Environment`` (not MinAtar's gym registration) so that every
+protocol choice -- sticky actions 0.1, difficulty ramping, full 6-action set, a 100,000-step
+cap reported as truncation, channels-first uint8 observations, one seeded ``RandomState`` --
+is an argument of :func:`make_minatar` and cannot change with a MinAtar release.
+:func:`make_minatar_vector` stacks one environment per seed with same-step autoreset (the
+contract of :mod:`distalign.envs.nchain`). The protocol and its reasons:
+docs/environments.md#minatar.
 """
 
 from __future__ import annotations
@@ -67,7 +23,7 @@ from distalign.errors import UserError, require
 #: The five MinAtar games (Young & Tian 2019), by MinAtar's module names.
 GAMES: tuple[str, ...] = ("asterix", "breakout", "freeway", "seaquest", "space_invaders")
 
-#: Default episode cap (agent steps), reported as truncation; see the module docstring.
+#: Default episode cap (agent steps), reported as truncation; see docs/environments.md#minatar.
 DEFAULT_MAX_EPISODE_STEPS = 100_000
 
 #: MinAtar's full action set: no-op, left, up, right, down, fire.
@@ -76,7 +32,9 @@ N_FULL_ACTIONS = 6
 _SEED_LIMIT = 2**32
 
 
-def _check_game(game: Any) -> str:
+def check_game(game: Any) -> str:
+    """``game`` unchanged if it is a MinAtar game, else one UserError listing the valid ones
+    (needs no MinAtar install, so a sweep can check its grid up front)."""
     if not isinstance(game, str) or game not in GAMES:
         raise UserError(f"unknown MinAtar game {game!r}; valid games: {', '.join(GAMES)}")
     return game
@@ -103,7 +61,7 @@ def _import_minatar() -> Any:
 
 
 class MinAtarEnv(gymnasium.Env[np.ndarray, int]):
-    """One MinAtar game under the protocol of the module docstring (gymnasium 1.x API).
+    """One MinAtar game under the protocol of docs/environments.md#minatar (gymnasium 1.x API).
 
     Prefer :func:`make_minatar`, which validates the game name first. ``seed=None`` seeds
     MinAtar from fresh OS entropy.
@@ -121,7 +79,7 @@ class MinAtarEnv(gymnasium.Env[np.ndarray, int]):
         max_episode_steps: int | None = DEFAULT_MAX_EPISODE_STEPS,
         minimal_action_set: bool = False,
     ) -> None:
-        game = _check_game(game)
+        game = check_game(game)
         require(
             isinstance(sticky_action_prob, int | float | np.integer | np.floating)
             and not isinstance(sticky_action_prob, bool)
@@ -197,13 +155,14 @@ class MinAtarEnv(gymnasium.Env[np.ndarray, int]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start a new episode; ``seed`` reseeds MinAtar's random stream (module docstring)."""
+        """Start a new episode; ``seed`` reseeds MinAtar's random stream (see
+        docs/environments.md#minatar)."""
         if seed is not None:
             seed = _check_seed(seed)
         super().reset(seed=seed)
         if seed is not None:
             self._game.seed(seed)
-        self._game.last_action = 0  # see "Sticky actions" in the module docstring
+        self._game.last_action = 0  # sticky actions: docs/environments.md#minatar
         self._game.reset()
         self._steps = 0
         self._done = False
@@ -241,10 +200,10 @@ def make_minatar(
     """One MinAtar ``game`` (one of :data:`GAMES`) seeded with ``seed``.
 
     The defaults are MinAtar's (sticky p = 0.1, difficulty ramping, full 6-action set; Young
-    & Tian 2019) plus a 100_000-step truncation cap; the module docstring states each
+    & Tian 2019) plus a 100_000-step truncation cap; docs/environments.md#minatar states each
     choice. An unknown game or a missing MinAtar install is a :class:`UserError`.
     """
-    game = _check_game(game)
+    game = check_game(game)
     return MinAtarEnv(
         game,
         _check_seed(seed),
@@ -268,7 +227,7 @@ def make_minatar_vector(
     expects. ``reset()`` without a seed starts each sub-env from its own seed; gymnasium's
     ``reset(seed=s)`` reseeds sub-env i with ``s + i``.
     """
-    game = _check_game(game)
+    game = check_game(game)
     require(
         isinstance(seeds, Sequence | np.ndarray) and not isinstance(seeds, str)
         and len(seeds) >= 1,

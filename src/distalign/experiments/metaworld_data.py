@@ -1,41 +1,11 @@
 """``distalign data metaworld``: offline preference datasets with exact policy labels (§5.3.1).
 
-What is in a dataset:
-- **Episodes.** 250-step episodes come from scripted experts with exact Gaussian behaviour:
-  ``noisy`` a ~ N(mu*(s), sigma^2 I), or ``goal-biased`` / ``biased`` a ~ N(mu*(s~), 0.3^2 I),
-  the expert acting on object and goal positions displaced by up to b metres: a fixed
-  smooth function of the observed goal (``goal-biased``, the default) or a per-episode
-  random offset of magnitude U[0, 2b] (``biased``) (``envs.metaworld.BiasedExpert``).
-  Zero-mean noise lets BC recover the expert; a per-episode offset hidden from the state
-  makes BC average conflicting targets (0 % success for every method at ``quick``). The
-  goal-dependent offset gives a behaviour whose mean is a function of the state and fails
-  for some goal placements, like the dissertation's partly trained SAC checkpoints.
-  The parameter (sigma or b) is calibrated per task to about 50 % ("p50") and 20 % ("p20")
-  success, or given.
-- **Data kinds.** ``homogeneous`` uses p50 alone; ``heterogeneous`` mixes p20 and p50
-  episodes half and half, in the spirit of App. C.4.4.
-- **Segments.** Each episode gives ``segments_per_episode`` segments of 64 steps with
-  uniformly drawn starts. Every step carries its exact Gaussian policy label (mean,
-  log-std).
-- **Oracle labels.** The score of a segment is CPL's optimal-advantage sum with respect to the
-  scripted expert pi*. Under MuJoCo's deterministic dynamics it telescopes to
-  sum_t r_t + V*(s_T) - V*(s_0), gamma = 1 (Table C.3). The two expert values come from
-  rollouts from faithfully restored states, which is exact, not an estimate
-  (``envs.metaworld.check_advantage_oracle`` verifies it step by step).
-- **How the score is stored.** ``scores["advantage"]`` holds the terms of that telescoped sum:
-  r_t, with -V*(s_0) added at the first step and V*(s_T) at the last. Only their sum per
-  segment is meaningful. ``scores["reward"]`` holds the rewards.
-- **Pairing.** Dense datasets sample pairs on the fly (no pairs stored). Sparse datasets store
-  a perfect matching with deterministic labels (Bradley-Terry probabilities with
-  ``--labels bt-soft``).
-
-Per-step regret labels (V*(s_t) - Q^{pi_b}(s_t, a_t)) would need Monte-Carlo over the
-behaviour's noise at every step, about 10^3 more simulation. They are not generated.
-
-Generation is split into parts of a few episodes, each written atomically to
-``OUT/parts/`` (``experiments.common.run_jobs``), and the calibration is kept in
-``OUT/calibration.json``. A rerun resumes, shows progress, and reports
-environment steps per second, oracle rollouts included.
+Episodes of scripted experts with exact Gaussian behaviour (noisy, goal-biased or biased,
+calibrated to about 20 % / 50 % success), cut into labelled segments, scored by CPL's
+optimal-advantage sum computed exactly from restored states (Table C.3) and paired densely or
+sparsely. Generation runs in atomic parts under ``OUT/parts/`` and resumes; the calibration is
+kept in ``OUT/calibration.json``. What a dataset holds and why:
+docs/algorithms/preference.md#metaworld-datasets-distalign-data-metaworld.
 """
 
 from __future__ import annotations

@@ -1,31 +1,11 @@
 """Aggregate statistics for Atari-style result tables, with honest uncertainty.
 
-Table 3.2 of the dissertation reports mean and median human-normalised scores as bare point
-estimates over few seeds (3 or 5 per game). Agarwal et al. ("Deep Reinforcement Learning at
-the Edge of the Statistical Precipice", NeurIPS 2021) show that such point estimates over a
-handful of runs routinely reverse under re-running, and recommend reporting instead
-
-* the **interquartile mean** (IQM: the mean of the middle 50% of all run x game scores),
-  which is robust to outlier games like the median but far less noisy than it;
-* the **optimality gap**, the amount by which scores fall short of a target (here human
-  level), insensitive to how far beyond it a few games go;
-* **stratified-bootstrap confidence intervals** for every aggregate: runs are resampled with
-  replacement *within each game* (the games are fixed, the seeds are the random part), the
-  aggregate is recomputed on each resample, and the percentile interval of those values is
-  reported.
-
-:func:`aggregate_metrics` computes mean, median, IQM and optimality gap with such intervals
-through Agarwal et al.'s own library, rliable (``rliable.metrics`` for the aggregates,
-``rliable.library.get_interval_estimates`` for the bootstrap), so the numbers are theirs and
-not a re-implementation. :func:`human_normalized` turns raw scores into the (runs, games)
-array it takes; :func:`raw_score_table` writes raw scores as a markdown table shaped like
-Table A.2.
-
-rliable is an optional dependency (``pip install 'distalign[atari]'``) imported only when
-:func:`aggregate_metrics` is called. rliable 1.2 builds on ``arch`` 7.x, which in turn does
-not import under pandas 3, and ``arch`` 8 rejects the ``random_state`` argument rliable 1.2
-always passes: a working install needs ``arch<8`` and ``pandas<3``. Either failure is reported
-as a :class:`~distalign.errors.UserError` naming that fix.
+:func:`aggregate_metrics` reports mean, median, interquartile mean and optimality gap with
+stratified-bootstrap intervals (Agarwal et al. 2021) through their library rliable, rather
+than Table 3.2's bare point estimates; :func:`human_normalized` and :func:`raw_score_table`
+prepare and print the scores. rliable is optional (``pip install 'distalign[atari]'``) and
+needs ``arch<8`` and ``pandas<3``; a failing import is one UserError naming that fix.
+Why and how: docs/algorithms/distributional.md#evaluation-and-aggregate-scores.
 """
 
 from __future__ import annotations

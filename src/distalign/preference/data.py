@@ -1,82 +1,12 @@
 """Preference data with policy labels (chapter 5): segments, pairs, labelers, one file format.
 
-PPL (§5.2) differs from CPL only in what it knows about each segment: the *behaviour policy*
-that produced it (Alg. 4 line 7). This module holds that data for both testbeds -- the tabular
-one (integer states and actions, categorical behaviour policies) and a MetaWorld-style one
-(continuous observations and actions, Gaussian behaviour policies) -- so one loader, one set
-of labelers and one on-disk format serve both.
-
-Objects
--------
-* :class:`SegmentSet` -- M segments of T steps with optional per-step policy labels
-  (``label_kind``: ``"categorical"`` pi(.|s_t) over A actions, ``"gaussian"`` mean / log-std,
-  ``"deterministic"`` pseudo-labels, ``"none"``), the behaviour policy of each segment
-  (``behaviour_id`` into ``behaviour_names``, for the heterogeneous datasets of §5.3.1) and
-  per-step ``scores`` a labeler may use (``"regret"`` Reg(s_t, a_t) of Eq. 5.2 under the
-  segment's own behaviour policy, ``"reward"`` r_t, ``"advantage"`` A*(s_t, a_t) =
-  alpha log pi*(a_t|s_t)).
-* :class:`PreferenceSet` -- P pairs of segment indices with P(first preferred) in [0, 1].
-* :class:`Labeler` and :func:`label_pairs` -- the synthetic annotator of §5.3.1: a per-segment
-  score (the sum over t of a per-step score, Table 5.1) and a rule turning two scores into a
-  label. Score conventions (higher is better): ``"regret"`` uses -sum_t Reg(s_t, a_t), which
-  makes sigma(score+ - score-) exactly the policy-labeled model P^{(pi+, pi-)} of §5.2.2;
-  ``"partial-return"`` uses sum_t r_t (Knox et al.'s partial return, §5.1.1);
-  ``"optimal-advantage"`` uses sum_t A*(s_t, a_t) (CPL's model, §5.1.1).
-* :class:`DensePairs` (§5.3.1 *Dense*: comparisons between all segment pairs, drawn uniformly
-  on the fly as CPL does) and :func:`sparse_pairs` (*Sparse*: one comparison per segment, a
-  random perfect matching).
-
-On-disk format (``.npz``, version 1)
-------------------------------------
-One file per dataset, written atomically by :func:`save_dataset` and read back by
-:func:`load_dataset` with ``allow_pickle=False``; every key is checked on load and unknown keys
-are refused (nothing is silently ignored).
-
-=====================  ==============  ==========================  =============================
-key                    dtype           shape                       meaning
-=====================  ==============  ==========================  =============================
-``format``             str (``<U``)    ()                          ``"distalign-preference"``
-``version``            int64           ()                          ``1``
-``obs``                int64 / float32 (M, T) / (M, T, obs_dim)    state indices / observations
-``actions``            int64 / float32 (M, T) / (M, T, act_dim)    action indices / actions
-``label_kind``         str             ()                          categorical, gaussian,
-                                                                   deterministic or none
-``label_probs``        float64         (M, T, A)                   categorical only: pi(.|s_t)
-``label_mean``         float32         (M, T, act_dim)             gaussian only
-``label_log_std``      float32         (M, T, act_dim)             gaussian only
-``behaviour_id``       int64           (M,)                        index into behaviour_names
-``behaviour_names``    str             (K,)                        distinct names, K >= 1
-``score__<name>``      float64         (M, T)                      per-step score ``<name>``
-``pair_first``         int64           (P,)                        optional, all three or none
-``pair_second``        int64           (P,)                        index of the other segment
-``pair_label``         float64         (P,)                        P(first preferred) in [0, 1]
-``meta_json``          str             ()                          JSON object: generator
-                                                                   parameters (never pickle)
-``checksums_json``     str             ()                          JSON object: array name ->
-                                                                   checksum of every other
-                                                                   array (optional: files
-                                                                   written before it load
-                                                                   unchecked)
-=====================  ==============  ==========================  =============================
-
-The checksum manifest (:func:`distalign.integrity.manifest`) is the first member of the
-archive and is verified on load, so a damaged file (a flipped byte that zip's own CRC misses,
-a zip directory that lost its last members) is refused rather than read with arrays silently
-missing. Every member's declared shape is checked against its size in the archive before
-anything is allocated.
-
-Why ``.npz`` rather than Minari or HDF5: a preference dataset is a dozen rectangular arrays
-that fit in memory (the MetaWorld size of §5.3.1, 20k segments x 64 steps x 39 float32
-observations, is ~200 MB before compression), read whole by every learner. NumPy already is a
-dependency and ``np.load(..., allow_pickle=False)`` reads only plain arrays, so a dataset file
-cannot execute code; the archive is one file, built in memory and renamed into place by
-:func:`distalign.io.write_bytes`, so an interrupted generator never leaves half a dataset.
-HDF5 would add h5py for chunked partial reads and in-place appends that nothing here needs.
-Minari is organised around whole episodes for offline RL; it has no place for preference
-pairs, per-step behaviour-policy distributions or labeler scores, so they would live in a
-side file anyway, plus a dependency and its dataset-registry conventions. The price of
-``.npz``: no partial reads and no appending -- a changed dataset is rewritten whole, which is
-fine for data generated once per study.
+PPL (§5.2) differs from CPL only in knowing each segment's behaviour policy (Alg. 4 line 7).
+:class:`SegmentSet` (segments with per-step policy labels and scores), :class:`PreferenceSet`,
+:class:`Labeler` / :func:`label_pairs` (the synthetic annotator of §5.3.1, Table 5.1),
+:class:`DensePairs` and :func:`sparse_pairs` serve the tabular and the MetaWorld testbeds
+alike; :func:`save_dataset` / :func:`load_dataset` read and write the one on-disk format
+(``.npz`` version 1, atomic, checksummed, never unpickled). The keys, the guarantees and why
+``.npz``: docs/dataset-format.md.
 """
 
 from __future__ import annotations
@@ -192,7 +122,7 @@ class SegmentSet:
       ``"none"`` (CPL-style data; PPL refuses it, :func:`require_policy_labels`);
     * ``behaviour_id``: int64 (M,) index into ``behaviour_names`` (distinct names); default:
       every segment from one behaviour policy named ``"unknown"``;
-    * ``scores``: name -> float64 (M, T) per-step scores for the labelers (module docstring).
+    * ``scores``: name -> float64 (M, T) per-step scores for the labelers (docs/dataset-format.md).
     """
 
     obs: np.ndarray
@@ -534,7 +464,7 @@ class PreferenceSet:
 
 
 def segment_scores(segments: SegmentSet, name: str, sign: float = 1.0) -> np.ndarray:
-    """sign * sum_t scores[name][:, t], float64 (M,): the per-segment score of the
+    """``sign * sum_t scores[name][:, t]``, float64 (M,): the per-segment score of the
     score-based Bradley-Terry model (§5.1.1, P = sigma(sum_t S+ - S-))."""
     require(name in segments.scores,
             f"this dataset has no per-step score {name!r}; it has {sorted(segments.scores)}")
@@ -724,7 +654,7 @@ _STRINGS = ("format", "label_kind", "meta_json")
 
 def save_dataset(path: Path | str, segments: SegmentSet, pairs: PreferenceSet | None = None,
                  meta: Mapping | None = None) -> None:
-    """Write one ``.npz`` dataset atomically (format in the module docstring). ``meta`` must
+    """Write one ``.npz`` dataset atomically (format: docs/dataset-format.md). ``meta`` must
     be JSON-serialisable (generator parameters: seeds, labeler, dataset kind)."""
     require(isinstance(segments, SegmentSet), "save_dataset takes a SegmentSet")
     meta = {} if meta is None else meta

@@ -111,8 +111,10 @@ class GaussianPolicy(nn.Module):
         return mu + math.exp(self.log_std) * rng.standard_normal(mu.shape)
 
 
-def _pairs(source: DensePairs | PreferenceSet, rng: np.random.Generator, batch: int
-           ) -> PreferenceSet:
+def sample_pairs(source: DensePairs | PreferenceSet, rng: np.random.Generator, batch: int
+                 ) -> PreferenceSet:
+    """A minibatch of ``batch`` labelled pairs: drawn afresh from *Dense* pairs, or uniformly
+    with replacement from a fixed *Sparse* set (shared by the offline learners)."""
     if isinstance(source, DensePairs):
         return source.sample(rng, batch)
     idx = rng.integers(0, len(source.first), size=batch)
@@ -168,7 +170,7 @@ def train_offline(segments: SegmentSet, pairs: DensePairs | PreferenceSet, cfg: 
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda k: min(1.0, (k + 1) / cfg.warmup) if cfg.warmup else 1.0)
     for _ in range(cfg.steps):
-        ps = _pairs(pairs, rng, cfg.batch)
+        ps = sample_pairs(pairs, rng, cfg.batch)
         f, s2 = torch.from_numpy(np.array(ps.first)), torch.from_numpy(np.array(ps.second))
         y = torch.from_numpy(np.array(ps.label, dtype=np.float32))
         mu1, mu2 = policy.mean(obs[f]), policy.mean(obs[s2])

@@ -1,46 +1,11 @@
 """Online PPL (§5.3.4, App. C.4.5, Table C.2): policy-labeled preference learning from scratch.
 
-In the online setting every segment's behaviour policy is known exactly: it is the actor that
-rolled it out. PPL's policy labels then cost nothing. The loop repeats three phases:
-
-1. **Rollouts.** ``rollout_steps`` environment steps (1,000 in Table C.2, four 250-step
-   episodes) with actions sampled from the current Gaussian actor N(mu_psi(s), e^{-1} I) and
-   no other exploration. Each step stores the actor's mean at that state, which is the exact
-   policy label, and the actor's parameters are kept for the recent phase and the
-   ``history`` before it (the "stored actor parameters at rollout time"; the label means are
-   what the KL needs).
-2. **Queries.** The most recent policy is compared with one drawn uniformly from the
-   ``history`` = 25 policies before it. The recent policy's candidate segments are
-   over-sampled 3x and ranked by their regret under the current policy; ``queries`` of them
-   are kept (see "Ranking" below). The other policy's segments are drawn uniformly. The teacher
-   (:mod:`distalign.preference.teacher`, on the oracle scores) labels each pair.
-3. **Update.** ``epochs`` passes of minibatch Adam over *all* queries collected so far, with
-   the PPL loss at lambda = 1 (no asymmetric regulariser online, Table C.2), alpha = 0.1 and
-   the L-step look-ahead of §5.2.3.
-
-Choices where the text is silent or ambiguous (each a config field):
-
-* **Candidate segments.** Each episode is cut into back-to-back windows of ``segment``
-  steps after a random offset (``envs.metaworld.window_starts``; 7 windows of 32 per
-  250-step episode, 28 per phase). The oracle scores each window exactly when the episode
-  ends. The recent policy's over-sampling draws ``min(3 n, pool)`` windows: with
-  button-press's budget (20 queries per phase) the pool of 28 caps it below 3x.
-* **Ranking.** "Ranked based on their regret scores relative to the current policy; the
-  top-ranked segments are retained" does not say which end is the top. The regret of a
-  segment under the current policy is -S = -alpha sum_t [log pi_psi(a_t|s_t) - lookahead KL]
-  (the negative of its PPL score). We keep the highest-regret segments
-  (``rank="high-regret"``, the issue's reading "ranked highest by regret"): right after the
-  rollouts the current policy *is* the recent one, the KL terms vanish, and these are the
-  segments whose actions the policy found least likely, i.e. its largest exploratory
-  deviations, which carry the most information about which deviation is better.
-  ``rank="low-regret"`` keeps the other end (the highest PPL scores) and ``"none"`` skips the
-  ranking.
-* **First phase.** With no earlier policy, phase 0 compares the recent policy with itself.
-* **Look-ahead L.** Table C.2 gives none; Fig. C.13 ablates L in {5, 10, 20}. The default
-  is 10.
-* **Epochs, batch.** Not given; defaults 5 epochs of batch 64 per update phase.
-* **Budget.** ``max_feedback`` queries in all, ``queries`` per phase (the study derives it
-  from the budget). A query the teacher skips still counts, as in B-Pref.
+Online, every segment's behaviour policy is the actor that rolled it out, so PPL's policy
+labels cost nothing. The loop repeats rollouts (storing the actor's mean as the exact label),
+queries (the recent policy against one of the 25 before it, its segments over-sampled 3x and
+ranked by regret) and an update (the PPL loss over all queries so far). The choices where the
+text is silent (ranking end, look-ahead, epochs, candidate windows), each a config field:
+docs/algorithms/preference.md#online-ppl-app-c45-table-c2.
 """
 
 from __future__ import annotations
@@ -68,7 +33,8 @@ RANKS = ("high-regret", "low-regret", "none")
 
 @dataclass(frozen=True)
 class OnlinePPLConfig:
-    """Hyperparameters; defaults from Table C.2 and App. C.4.5 (silent ones: module docstring)."""
+    """Hyperparameters; defaults from Table C.2 and App. C.4.5 (where they are silent:
+    docs/algorithms/preference.md#online-ppl-app-c45-table-c2)."""
 
     hidden: tuple[int, ...] = (256, 256)
     log_std: float = -1.0

@@ -26,7 +26,7 @@ from torch import nn
 from distalign.errors import require
 from distalign.preference import losses as L
 from distalign.preference.data import DensePairs, PreferenceSet, SegmentSet
-from distalign.preference.gaussian import GaussianPolicy, _pairs
+from distalign.preference.gaussian import GaussianPolicy, sample_pairs
 from distalign.validation import check_config
 
 
@@ -102,7 +102,7 @@ class PIQL:
         act = torch.from_numpy(np.array(segments.actions, dtype=np.float32))
         opt = torch.optim.Adam(self.reward.parameters(), lr=cfg.lr)
         for _ in range(cfg.reward_steps):  # phase 1: Bradley-Terry on partial returns
-            ps = _pairs(pairs, rng, cfg.batch)
+            ps = sample_pairs(pairs, rng, cfg.batch)
             f, s2 = torch.from_numpy(np.array(ps.first)), torch.from_numpy(np.array(ps.second))
             y = torch.from_numpy(np.array(ps.label, dtype=np.float32))
             logits = self.r(obs[f], act[f]).sum(-1) - self.r(obs[s2], act[s2]).sum(-1)
