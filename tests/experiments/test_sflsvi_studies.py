@@ -32,26 +32,86 @@ def test_regret_study_follows_the_contract(regret):
                  "bonus_sweep.png"):
         assert (out / name).stat().st_size > 0, name
     assert set(res["mdps"]) == {"riverswim", "random", "linear"}
+    # tuning and report seeds are both recorded and disjoint
+    assert res["tune_seeds"] and res["report_seeds"]
+    assert not set(res["tune_seeds"]) & set(res["report_seeds"])
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["tune_seeds"] == res["tune_seeds"] and cfg["report_seeds"] == res["report_seeds"]
+    for entry in res["mdps"].values():
+        for cell in entry["selected"].values():
+            assert cell["seeds"] == "report"
+            assert len(cell["final_regret_per_seed"]) == len(res["report_seeds"])
+        for sweep in entry["sweep"].values():
+            assert all(c["seeds"] == "tune" and len(c["final_regret_per_seed"])
+                       == len(res["tune_seeds"]) for c in sweep)
+        assert {"published", "greedy"} <= set(entry["reference"]["ucbvi-hoeffding"])
+        assert "sf-lsvi-pooled" in entry["selected"]
+        # reported SF-LSVI runs carry N = 4 moments, so they project; the tuning runs (N = 1,
+        # the same actions) have nothing to project
+        assert entry["selected"]["sf-lsvi"]["projected_fraction"] > 0
+        assert "projected_fraction" not in entry["sweep"]["sf-lsvi"][0]
+
+
+def test_selection_uses_only_the_tuning_seeds(regret):
+    """The selected point is the tuning sweep's argmin, whatever the report seeds say."""
+    _, res = regret
+    for entry in res["mdps"].values():
+        for label, cell in entry["selected"].items():
+            sweep = entry["sweep"]["sf-lsvi" if label == "lsvi-ucb" else label]
+            tuned = next(c for c in sweep
+                         if (c["bonus_point"], c["lam"]) == (cell["bonus_point"], cell["lam"]))
+            assert tuned["final_regret_mean"] == min(c["final_regret_mean"] for c in sweep)
 
 
 def test_sf_lsvi_regret_equals_lsvi_ucb_and_beats_random(regret):
     _, res = regret
     for entry in res["mdps"].values():
         assert entry["max_regret_gap_sf_vs_lsvi_ucb"] == 0.0
-        sweep = entry["sweep"]
-        for a, b in zip(sweep["sf-lsvi"], sweep["lsvi-ucb"], strict=True):
-            assert a["final_regret_per_seed"] == b["final_regret_per_seed"]
-        rnd = entry["tuned"]["random"]["final_regret_mean"]
-        assert entry["tuned"]["sf-lsvi"]["final_regret_mean"] < rnd
+        for name, cells in (("selected", entry["selected"]),
+                            ("theory", {k: v["theory"] for k, v in entry["reference"].items()
+                                        if k in ("sf-lsvi", "lsvi-ucb")})):
+            assert (cells["sf-lsvi"]["final_regret_per_seed"]
+                    == cells["lsvi-ucb"]["final_regret_per_seed"]), name
+        st = entry["steering"]
+        assert st["runs"] == 2 * 3 * len(st["n_moments"])
+        assert st["identical_to_lsvi_ucb"] == st["runs"]
+        rnd = entry["selected"]["random"]["final_regret_mean"]
+        assert entry["selected"]["sf-lsvi"]["final_regret_mean"] < rnd
         # random's regret per episode is the constant V*_1 - V^unif_1: slope exactly 1
-        assert entry["tuned"]["random"]["loglog_slope"] == pytest.approx(1.0, abs=1e-9)
+        assert entry["selected"]["random"]["loglog_slope"] == pytest.approx(1.0, abs=1e-9)
 
 
-def test_the_theoretical_bonus_over_explores(regret):
+def test_the_theoretical_bonus_is_uniform_random_play(regret):
+    """At the theory scale Q = H at every pair in every episode: the learners tie everywhere,
+    so their equality there is that of two uniformly random players."""
     _, res = regret
     for entry in res["mdps"].values():
-        theory = next(c for c in entry["sweep"]["sf-lsvi"] if c["bonus_point"] == "theory")
-        assert theory["final_regret_mean"] > entry["tuned"]["sf-lsvi"]["final_regret_mean"]
+        theory = entry["reference"]["sf-lsvi"]["theory"]
+        assert theory["capped_fraction"] == 1.0
+        assert theory["final_regret_mean"] > entry["selected"]["sf-lsvi"]["final_regret_mean"]
+        assert entry["theory_point"]["capped_fraction"] == 1.0
+
+
+def test_edges_of_the_grid_are_extended(regret):
+    """A selected numeric point is interior unless the extension budget ran out."""
+    _, res = regret
+    for entry in res["mdps"].values():
+        for label in ("ucbvi-hoeffding", "ucbvi-bernstein", "sf-lsvi"):
+            cell = entry["selected"][label]
+            assert cell["interior"] or cell["grid_extensions"] >= 1, (label, cell)
+
+
+def test_half_decade_ladder_and_extension_rule():
+    from distalign.experiments.sflsvi_regret import _extension, half_decade
+
+    assert half_decade(0.0003, up=False) == pytest.approx(0.0001)
+    assert half_decade(0.001, up=False) == pytest.approx(0.0003)
+    assert half_decade(1.0, up=True) == pytest.approx(3.0)
+    assert half_decade(3.0, up=True) == pytest.approx(10.0)
+    assert _extension([(1.0, 5.0), (0.01, 3.0), (0.001, 1.0)]) == pytest.approx(0.0003)
+    assert _extension([(1.0, 1.0), (0.01, 3.0)]) == pytest.approx(3.0)
+    assert _extension([(1.0, 5.0), (0.01, 1.0), (0.001, 3.0)]) is None
+    assert _extension([("theory", 0.5), (3.0, 5.0), (1.0, 1.0)]) is None  # theory: no edge
 
 
 def test_tracking_study_follows_the_contract(tracking):

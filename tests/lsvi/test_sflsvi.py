@@ -202,7 +202,33 @@ def test_projection_keeps_every_carried_moment_vector_feasible(projection):
     fixed = runs[True].last["psi_v"][:-1]
     assert not is_feasible(raw, mdp.H).all()
     assert is_feasible(fixed, mdp.H, tol=1e-8).all()
+    # ... and of a law on the support of the return still to come, [0, H - h] (0-based h),
+    # or [0, psi_1] where the optimistic psi_1 exceeds it
+    n = np.arange(1, 5)
+    for h in range(mdp.H):
+        b = np.maximum(mdp.H - h, fixed[h, :, 0])[:, None]
+        unit = fixed[h] * float(mdp.H) ** (n - 1) / b ** n
+        assert is_feasible(unit, 1.0, tol=1e-8, normalized=False).all(), h
+    assert not all(is_feasible(raw[h] * float(mdp.H) ** (n - 1) / (mdp.H - h) ** n, 1.0,
+                               normalized=False).all() for h in range(mdp.H))
     # exact: both runs compute psi_1 by the same ops on the same shapes, and the higher
     # moments (the only values that differ) enter it with coefficient 0
     assert np.array_equal(raw[..., 0], fixed[..., 0])
     assert 0 < runs[True].n_projected <= runs[True].n_checked
+
+
+@pytest.mark.parametrize("algo", ["ucbvi-hoeffding", "ucbvi-bernstein"])
+def test_ucbvi_q_values_never_increase(algo):
+    """Azar et al. 2017, Alg. 2 (UCB-Q-values): Q_{k,h} = min(Q_{k-1,h}, H, r + PV + b), so the
+    optimistic values are non-increasing in k and start at H."""
+    mdp = random_mdp(S=4, A=2, H=4, rng=np.random.default_rng(6))
+    agent = make_learner(mdp, LSVIConfig(algo=algo, bonus=0.01), 100)
+    assert np.all(agent.Q_prev == mdp.H)
+    rng, sampler, prev = np.random.default_rng(0), mdp.sampler(), agent.Q_prev.copy()
+    shrank = False
+    for _ in range(100):
+        agent.observe(*sampler.episode(agent.plan(rng), rng))
+        assert np.all(agent.Q_prev <= prev)
+        shrank |= bool(np.any(agent.Q_prev < prev))
+        prev = agent.Q_prev.copy()
+    assert shrank

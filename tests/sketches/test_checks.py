@@ -19,6 +19,7 @@ from distalign.sketches.functionals import (
     MeanVariance,
     MomentPolynomialSketch,
     VarianceOnly,
+    central_moments,
     make_sketch,
     raw_moments,
 )
@@ -144,3 +145,32 @@ def test_bad_arguments():
         check_unbiasedness(make_sketch("moments"), rng(0), alpha=1.5)
     with pytest.raises(UserError, match="gamma"):
         check_closedness(make_sketch("moments"), rng(0), gamma=float("nan"))
+
+
+def test_not_bu_holds_only_up_to_k_max_unless_the_degree_is_reached():
+    """central_moments(6) without its estimator: no unbiased estimator from k <= 5 samples
+    exists, one from 6 does. At k_max = 5 the decision is "not BU up to k = 5", never "not BU";
+    the default k_max is the sketch's degree, which decides for every k."""
+    from distalign.sketches.checks import default_k_max
+
+    cm6 = central_moments(6)
+    bare = MomentPolynomialSketch("cm6_bare", cm6.poly, 6)  # same values, no estimator
+    assert default_k_max(bare) == 6 and default_k_max(make_sketch("quantiles")) == 4
+    short = check_unbiasedness(bare, rng(30), n_mc=200, instances=1, k_max=5)
+    assert short.verdict is False and short.refuted_for == "k <= 5" and short.k_max == 5
+    assert "not BU up to k = 5" in short.reason
+    full = check_unbiasedness(bare, rng(30), n_mc=200, instances=1)
+    assert full.k_max == 6 and full.existence["complete"]
+    assert full.verdict is None and full.existence["k_min_unbiased"] == 6
+    # with the U-statistic supplied the sketch is BU, even when k_max stops short of 6
+    assert check_unbiasedness(cm6, rng(31), n_mc=500, instances=2, k_max=5).verdict is True
+
+
+def test_a_refutation_at_the_degree_or_by_moving_mass_covers_every_k():
+    variance = check_unbiasedness(make_sketch("variance"), rng(32), **FAST_U)
+    assert variance.refuted_for == "any k" and variance.existence["split_gap"] > 1e-2
+    skew = check_unbiasedness(make_sketch("mean_var_skewness"), rng(33), **FAST_U)
+    # equal (mean, variance, skewness) fix the mixture's: no split certificate, so the
+    # refutation holds for k <= k_max only (non-polynomial in P, so in fact for every k)
+    assert skew.verdict is False and skew.refuted_for == "k <= 4"
+    assert skew.existence["split_gap"] < 1e-9

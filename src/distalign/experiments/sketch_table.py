@@ -3,7 +3,11 @@
 For each sketch of :data:`distalign.sketches.functionals.SKETCHES` we run the numerical
 decisions of :mod:`distalign.sketches.checks`: closedness under B_r (gamma = 1, the
 episodic setting of §4.2) and under B_{r,gamma} with gamma = 0.9 (Thm 4.3.6's discounted
-remark), and unbiasedness (Def. 4.3.4). :data:`FIG_4_1_CLAIMS` writes down what the
+remark), and unbiasedness (Def. 4.3.4) examined up to a sample size k_max per sketch: its
+polynomial degree where it has one (which decides for every k, see
+:func:`~distalign.sketches.checks.default_k_max`), else the preset's ``k_max``, in which case a
+"not BU" holds for k <= k_max only unless another certificate covers every k; the table says
+which. :data:`FIG_4_1_CLAIMS` writes down what the
 dissertation *says* (Fig. 4.1 and the passages it summarises); it is the thing being checked,
 never an input to a verdict. Disagreements are reported, not forced.
 
@@ -22,7 +26,7 @@ from distalign.errors import require
 from distalign.experiments.common import check_preset, default_workers, worker_pool
 from distalign.io import write_config, write_csv, write_json, write_text
 from distalign.progress import Progress
-from distalign.sketches.checks import check_closedness, check_unbiasedness
+from distalign.sketches.checks import check_closedness, check_unbiasedness, default_k_max
 from distalign.sketches.functionals import SKETCHES, make_sketch
 
 DISCOUNT = 0.9
@@ -60,15 +64,24 @@ FIG_4_1_CLAIMS: dict[str, dict] = {
                       source="Fig. 4.1 (B); Thm 4.3.3"),
     "median": dict(bc=False, bu=False, bc_discounted=False,
                    source="Fig. 4.1 (B); §4.3.2; App. B.3.3 Example 5"),
-    "variance": dict(bc=False, bu=None, bc_discounted=None,
+    "variance": dict(bc=False, bu=True, bc_discounted=None,
                      source="App. B.3.3 Example 2 (not mixture-consistent, so not BC by "
-                            "Lemma B.3.3); BU not stated, but Lemma 4.3.5 with the §4.3.2 "
-                            "remark 'variance is homogeneous of degree 2' would imply BU"),
+                            "Lemma B.3.3); BU implied, not stated: Lemma 4.3.5 (<=) with the "
+                            "§4.3.2 remark 'variance is homogeneous of degree 2'"),
 }
 
 
 def _sym(v: bool | None) -> str:
     return {True: "✓", False: "✗", None: "?"}[v]
+
+
+def _bu_cell(row: dict) -> str:
+    """The BU verdict with its scope: a refutation says up to which k it holds."""
+    u = row["unbiasedness"]
+    if row["bu"] is False:
+        scope = u["refuted_for"]
+        return "✗ (any k)" if scope == "any k" else f"✗ (k ≤ {u['k_max']})"
+    return _sym(row["bu"])
 
 
 def classify_sketch(name: str, params: dict, seed: int = SEED) -> dict:
@@ -86,7 +99,8 @@ def classify_sketch(name: str, params: dict, seed: int = SEED) -> dict:
                            configs=params["configs"], n_verify=params["n_verify"],
                            gamma=DISCOUNT)
     bu = check_unbiasedness(sketch, rngs[2], ks=tuple(params["ks"]), n_mc=params["n_mc"],
-                            instances=params["instances"], k_max=params["k_max"])
+                            instances=params["instances"],
+                            k_max=default_k_max(sketch, params["k_max"]))
     return {"name": name, "description": SKETCHES[name].description,
             "params": sketch.params(), "dim": sketch.dim, "linear": sketch.linear,
             "closedness": bc.to_dict(), "closedness_discounted": bcd.to_dict(),
@@ -110,6 +124,8 @@ def _evidence(row: dict) -> str:
         parts.append(f"lsq residual {res:.0e}, solvable from k = {ex['k_min_unbiased']}")
     else:
         parts.append(f"lsq residual {res:.1e} at k = {ex['k'][-1]}")
+        if (ex.get("split_gap") or 0.0) > 1e-6:
+            parts.append(f"target moves by {ex['split_gap']:.1e} between equal-sketch states")
     if u["estimator_mc"] is not None:
         parts.append(f"estimator max |z| {u['estimator_mc']['max_abs_z']:.1f} "
                      f"(crit {u['estimator_mc']['z_crit']:.1f})")
@@ -120,18 +136,25 @@ def _evidence(row: dict) -> str:
 
 
 def _table(rows: dict[str, dict]) -> str:
-    lines = [f"| sketch | BC computed | BC computed (γ = {DISCOUNT}) | BU computed | "
+    lines = [f"| sketch | BC computed | BC computed (γ = {DISCOUNT}) | BU computed | k_max | "
              "Fig. 4.1 says (BC, BU, BC γ<1) | agrees | evidence |",
-             "|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|"]
     for name, row in rows.items():
         cl = row["claim"]
         claim = f"{_sym(cl['bc'])}, {_sym(cl['bu'])}, {_sym(cl['bc_discounted'])}"
         agree = {True: "yes", False: "**NO**", None: "n/a"}[row["agrees"]]
+        u = row["unbiasedness"]
+        kmax = f"{u['k_max']}" + (" (degree)" if u["existence"]["complete"] else "")
         lines.append(f"| {name} | {_sym(row['bc'])} | {_sym(row['bc_discounted'])} | "
-                     f"{_sym(row['bu'])} | {claim} | {agree} | {_evidence(row)} |")
+                     f"{_bu_cell(row)} | {kmax} | {claim} | {agree} | {_evidence(row)} |")
     lines.append("")
     lines.append("✓ decided true, ✗ decided false (certificate or counterexample), "
-                 "? undecided / not stated. 'agrees' compares only what the text states.")
+                 "? undecided / not stated. 'agrees' compares only what the text states. "
+                 "BU is examined for estimators of k = 1..k_max sampled sketches; "
+                 "'(degree)': k_max is the sketch's polynomial degree in the law, which "
+                 "decides for every k. ✗ (k ≤ k_max): no unbiased estimator from up to k_max "
+                 "samples; ✗ (any k): from any number (a degree-complete refutation, or the "
+                 "target moves while every sampled sketch keeps its law).")
     return "\n".join(lines) + "\n"
 
 
@@ -156,7 +179,8 @@ def _metrics_row(name: str, row: dict) -> dict:
            "partners_found": c["partners_found"], "partner_attempts": c["partner_attempts"],
            "counterexample_gap": (c["counterexample"] or {}).get("gap"),
            "counterexample_gap_discounted": (cd["counterexample"] or {}).get("gap"),
-           "k_min_unbiased": u["existence"]["k_min_unbiased"],
+           "k_min_unbiased": u["existence"]["k_min_unbiased"], "k_max": u["k_max"],
+           "bu_refuted_for": u["refuted_for"],
            "estimator_max_abs_z": mc.get("max_abs_z"), "estimator_z_crit": mc.get("z_crit"),
            "estimator_exact_rel_bias": mc.get("max_exact_rel_bias")}
     for k, res in zip(u["existence"]["k"], u["existence"]["max_rel_residual"], strict=True):

@@ -4,6 +4,12 @@ Unlike :mod:`distalign.lsvi.sflsvi` this keeps the raw transitions and recompute
 r + V_{h+1}(s') each episode (O(k d) per step, on top of the O(d^2) Sherman-Morrison update).
 It is deliberately a separate code path: SF-LSVI with N = 1 must take exactly its actions
 (tests), which checks SF-LSVI's sufficient-statistics shortcut against the plain algorithm.
+
+Jin et al. assume the reward function r_h known and regress only V_{h+1}(s'); here the target
+is the sampled r + V_{h+1}(s'), as in SF-LSVI, whose higher-moment targets need the sampled
+reward anyway. With deterministic rewards the two coincide; with random rewards the
+regression also averages the reward noise, a lower-order term of the same kind as the
+transition noise it already averages.
 """
 
 from __future__ import annotations

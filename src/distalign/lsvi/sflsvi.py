@@ -27,7 +27,16 @@ Reading of the text (each is a config option where the other reading is reasonab
 * line 11 clips the higher moments at H, which keeps each one in range but not the vector
   jointly feasible (e.g. H psi_2 < psi_1^2 is a negative variance). With ``project=True`` an
   infeasible (psi_1, ..., psi_N) at a greedy action is replaced by the nearest moment vector of
-  a law on [0, H] with the same psi_1 (so the policy is untouched); the count is reported.
+  a law with the same psi_1 (so the policy is untouched); the count is reported. The law's
+  support is that of the return still to come, [0, H - h + 1] at step h (1-indexed), widened
+  to [0, psi_1] where the optimistic psi_1 exceeds it (no law on the shorter interval has
+  that mean; the vector becomes that of the point mass at psi_1).
+
+Whatever the function class, the actions are those of LSVI-UCB at the same bonus: the
+regression over a product class F^(1) x ... x F^(N) decouples into one least-squares problem
+per component, the first has target psi_1 = r + V_{h+1}(s'), and the width w^(1) of the joint
+confidence region is that of the first component alone (``ellipsoid_width``). Nothing computed
+from psi_{2:N} reaches Q (see docs/algorithms/chapter4-errata.md).
 """
 
 from __future__ import annotations
@@ -37,8 +46,8 @@ import math
 import numpy as np
 
 from distalign.lsvi.config import LSVIConfig
-from distalign.lsvi.linear import greedy_random_ties, phi_norms, sherman_morrison
-from distalign.sketches.moment_space import _sequential, project_moments
+from distalign.lsvi.linear import ellipsoid_width, greedy_random_ties, sherman_morrison
+from distalign.sketches.moment_space import project_moments, project_moments_sequential
 
 
 class SFLSVI:
@@ -70,6 +79,8 @@ class SFLSVI:
         self.episodes = 0
         self.n_checked = 0
         self.n_projected = 0
+        self.n_decisions = 0
+        self.n_all_capped = 0  # decisions where every action's Q sat at the cap H
         self.last: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------------------ planning
@@ -103,11 +114,16 @@ class SFLSVI:
                 B += self.coef_cross @ np.einsum("psd,s->pd", G, m_cross[:, 1])
             F = self.Phi @ (Linv @ B.T)  # (SA, N): the regression f~ of line 6
             q = F[:, 0]
-            if bonus and cfg.bonus > 0:
-                q = q + cfg.bonus * phi_norms(self.Phi, Linv)  # width bonus, lines 7-8
+            if bonus and cfg.bonus > 0:  # width bonus b = w^(1), lines 7-8 (bonus = 2 sqrt(beta))
+                q = q + ellipsoid_width(self.Phi, Linv, (cfg.bonus / 2.0) ** 2)
             Q = np.minimum(q, H).reshape(S, A)
             Q_all[h] = Q
-            pi[h] = greedy_random_ties(Q, u[h]) if policy is None else policy[h]
+            if policy is None:
+                pi[h] = greedy_random_ties(Q, u[h])
+                self.n_decisions += S
+                self.n_all_capped += int((Q >= H - 1e-10).all(-1).sum())
+            else:
+                pi[h] = policy[h]
             idx = rows * A + pi[h]
             v = Q[rows, pi[h]]  # line 9 / 12
             vec = np.empty((S, N))
@@ -115,7 +131,7 @@ class SFLSVI:
             if N >= 2:
                 vec[:, 1:] = np.minimum(F[idx, 1:], H)  # line 11
                 if cfg.project:
-                    vec = self._project(vec)
+                    vec = self._project(vec, H - h)
             psi_v[h] = vec
             psi_v[h, :, 0] = v
             m_next = np.empty((S, N + 1))
@@ -126,18 +142,25 @@ class SFLSVI:
         self.last = {"psi_v": psi_v, "Q": Q_all}
         return pi
 
-    def _project(self, vec: np.ndarray) -> np.ndarray:
-        """Keep (psi_1, ..., psi_N) a moment vector of a law on [0, H] with psi_1 fixed.
+    def _project(self, vec: np.ndarray, remaining: int) -> np.ndarray:
+        """Keep (psi_1, ..., psi_N) the moment vector of a law with psi_1 fixed, supported on
+        [0, b], b = max(remaining, psi_1): the return of the ``remaining`` steps still to come
+        lies in [0, remaining] (rewards in [0, 1]), and where the optimistic psi_1 exceeds
+        that no law on it has mean psi_1 (then only the point mass at b = psi_1 is left).
 
+        Works on unit moments E[(Z/b)^n] so one call handles a different b per row.
         ``sequential`` clips each moment into its interval given the lower ones (exact and
         cheap); ``nearest`` solves the least-squares projection on a grid (slower)."""
-        H, norm = self.H, self.cfg.normalize
         self.n_checked += vec.shape[0]
+        n = np.arange(1, self.N + 1)
+        b = np.maximum(float(remaining), vec[:, 0])[:, None] ** n  # b^n per row and order
+        unit = vec * self.scale[1:] / b  # psi_n -> E[Z^n] -> E[(Z/b)^n]
         if self.cfg.projection == "nearest":
-            out, changed = project_moments(vec, H, fix_first=True, normalized=norm)
+            out, changed = project_moments(unit, 1.0, fix_first=True, normalized=False)
         else:
-            out, changed = _sequential(vec, float(H), norm, 1e-10)
+            out, changed = project_moments_sequential(unit, 1.0, normalized=False, tol=1e-10)
         self.n_projected += int(changed.sum())
+        out = np.where(changed[:, None], out * b / self.scale[1:], vec)
         out[:, 0] = vec[:, 0]  # psi_1 steers; never moved
         return out
 
@@ -157,4 +180,5 @@ class SFLSVI:
 
     def stats(self) -> dict:
         return {"moment_vectors_checked": self.n_checked,
-                "moment_vectors_projected": self.n_projected}
+                "moment_vectors_projected": self.n_projected,
+                "decisions": self.n_decisions, "decisions_all_capped": self.n_all_capped}

@@ -1,10 +1,14 @@
 """UCBVI (Azar, Osband & Munos 2017) for step-dependent tabular MDPs, with the two bonuses.
 
-Model-based optimistic value iteration on the empirical model of each step h:
-Q_h(s, a) = min(r^_h(s, a) + P^_h V_{h+1}(s, a) + b_h(s, a), H), Q_h = H where (h, s, a) was
-never tried. Counts are per step because our kernels are step-dependent (the paper's model is
-stationary; per-step counts are the standard episodic adaptation). Rewards are estimated from
-their samples (the paper assumes them known); their estimation error is of lower order.
+Model-based optimistic value iteration on the empirical model of each step h (their Alg. 1
+with Alg. 2, UCB-Q-values):
+Q_{k,h}(s, a) = min(Q_{k-1,h}(s, a), H, r^_h(s, a) + P^_h V_{k,h+1}(s, a) + b_h(s, a)),
+Q_{k,h} = H where (h, s, a) was never tried, Q_{0,h} = H. The min with the previous episode's
+Q makes the optimistic values non-increasing in k, as in the paper (Azar, Osband & Munos 2017,
+"Minimax Regret Bounds for Reinforcement Learning", ICML, PMLR 70, Alg. 2). Counts are per
+step because our kernels are step-dependent (the paper's model is stationary; per-step counts,
+i.e. the state (s, h), are the standard episodic adaptation). Rewards are estimated from their
+samples (the paper assumes R known); their estimation error is of lower order.
 
 Bonuses, L = ln(5 S A T / delta), T = K H, n = N_h(s, a), both multiplied by ``bonus``:
 * Hoeffding (UCBVI-CH): b = 7 H L sqrt(1 / n);
@@ -32,6 +36,7 @@ class UCBVI:
         self.L = math.log(5 * S * A * max(K * H, 1) / cfg.delta)
         self.n_sas = np.zeros((H, S, A, S))
         self.r_sum = np.zeros((H, S, A))
+        self.Q_prev = np.full((H, S, A), float(H))  # Q_{k-1,h}; Q_{0,h} = H
 
     def plan(self, rng: np.random.Generator) -> np.ndarray:
         H, S, A, L, c = self.H, self.S, self.A, self.L, self.cfg.bonus
@@ -57,6 +62,7 @@ class UCBVI:
             else:
                 b = 7 * H * L * np.sqrt(1.0 / nn)
             Q = np.where(seen, np.minimum(self.r_sum[h] / nn + ev + c * b, H), float(H))
+            Q = self.Q_prev[h] = np.minimum(Q, self.Q_prev[h])  # Alg. 2: min with Q_{k-1,h}
             pi[h] = greedy_random_ties(Q, u[h])
             v_next = Q[np.arange(S), pi[h]]
             n_state_next = n.sum(-1)  # visits to each state at step h, for step h - 1

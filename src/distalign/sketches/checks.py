@@ -280,12 +280,17 @@ def check_closedness(sketch: Sketch, rng: np.random.Generator, trials: int = 12,
 @dataclass
 class UnbiasednessResult:
     sketch: str
-    verdict: bool | None
+    verdict: bool | None  # True BU; False not BU for k <= k_max (``refuted_for`` says which)
     reason: str
     existence: dict  # least-squares residuals per k (the estimator-free decision)
     estimator_mc: dict | None  # Monte Carlo / exact test of the supplied estimator
     plugin_bias: dict | None = None  # exact bias of the natural plug-in, per k
     notes: list[str] = field(default_factory=list)
+    k_max: int = 0  # the largest sample size the existence decision examined
+    # with verdict False: "any k" when the certificate covers every sample size (a polynomial
+    # sketch refuted at k = its degree, or a target that moves while every sampled sketch
+    # keeps its law), else "k <= k_max"; None otherwise
+    refuted_for: str | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -356,24 +361,57 @@ def existence_residuals(sketch: Sketch, dists: list[DiscreteDist], ks, grid: np.
     return out
 
 
+def default_k_max(sketch: Sketch, fallback: int = 4) -> int:
+    """The sample size at which the existence decision is complete, where one is known.
+
+    If psi(sum_s P_s zeta_s) is a polynomial of degree D in P (``sketch.polynomial_degree``)
+    and some estimator from k samples is unbiased, one from D samples is: the target is then
+    a function of the group totals P_g alone (E_P[phi] is, for every k), hence a polynomial of
+    degree <= D in them, and the expectations of estimators from D samples span every
+    homogeneous degree-D polynomial in P_g, which on the simplex is every polynomial of degree
+    <= D. So k_max = D decides for every k; otherwise ``fallback``, and a refutation holds
+    only for k <= fallback."""
+    deg = sketch.polynomial_degree
+    return int(deg) if deg is not None else int(fallback)
+
+
+def _split_gap(sketch: Sketch, dists: list[DiscreteDist], grid: np.ndarray) -> float:
+    """How far the target moves when mass moves between states 0 and 1, which have the same
+    sketch value (so every estimator's law stays put): max rel. gap over the grid between
+    psi(mixture at P) and psi(mixture at P with P_0, P_1 swapped). Positive: no estimator from
+    any number of samples is unbiased."""
+    swapped = grid.copy()
+    swapped[:, [0, 1]] = grid[:, [1, 0]]
+    return max(rel_gap(sketch(mixture(dists, q)), sketch(mixture(dists, p)))
+               for p, q in zip(grid, swapped, strict=True))
+
+
 def check_unbiasedness(sketch: Sketch, rng: np.random.Generator, ks=(1, 2, 3, 5),
-                       n_mc: int = 4000, instances: int = 4, k_max: int = 4,
+                       n_mc: int = 4000, instances: int = 4, k_max: int | None = None,
                        n_states: int = 3, alpha: float = 0.01, tol: float = 1e-8,
                        low: float = 0.0, high: float = 4.0, max_atoms: int = 4,
-                       ) -> UnbiasednessResult:
+                       split_tol: float = 1e-6) -> UnbiasednessResult:
     """Decide Def. 4.3.4 for ``sketch``.
 
     (b) existence, estimator-free: :func:`existence_residuals` for k = 1..``k_max`` on
     ``instances`` instances of ``n_states`` next states (every other instance has two states
-    with equal sketches, from :func:`find_partner`). (a) the supplied estimator: Monte Carlo
-    bias over ``n_mc`` draws of k next states for each k in ``ks`` (k >= its minimum), a
-    two-sided (1 - ``alpha``) interval Bonferroni-corrected over instances x k x components,
-    plus the exact bias by enumerating all k-tuples. The plug-in's exact bias is reported for
-    illustration. Verdict: certificate of non-existence at k_max -> False; estimator passes
-    and no certificate -> True; otherwise None.
+    with equal sketches, from :func:`find_partner`, and on those the target is also compared
+    with mass moved between the two: :func:`_split_gap`). ``k_max=None`` takes
+    :func:`default_k_max`. (a) the supplied estimator: Monte Carlo bias over ``n_mc`` draws of
+    k next states for each k in ``ks`` with k >= its minimum (the minimum itself if no k in
+    ``ks`` reaches it), a two-sided (1 - ``alpha``) interval Bonferroni-corrected over
+    instances x k x components, plus the exact bias by enumerating all k-tuples. The plug-in's
+    exact bias is reported for illustration.
+
+    Verdict: certificate of non-existence at k_max -> False, "not BU up to k = k_max"
+    (``refuted_for`` = "k <= k_max"), widened to "any k" when ``k_max`` is at least the
+    sketch's polynomial degree or the split gap exceeds ``split_tol``; estimator passes and no
+    certificate -> True; otherwise None.
     """
     require(len(ks) >= 1 and all(int(k) == k and k >= 1 for k in ks),
             f"ks must be positive integers, got {ks}")
+    if k_max is None:
+        k_max = default_k_max(sketch)
     require(int(k_max) == k_max and k_max >= 1, f"k_max must be >= 1, got {k_max}")
     require(n_mc >= 2 and instances >= 1 and n_states >= 2, "n_mc/instances/n_states invalid")
     require(0 < alpha < 1, f"alpha must lie in (0, 1), got {alpha}")
@@ -384,21 +422,30 @@ def check_unbiasedness(sketch: Sketch, rng: np.random.Generator, ks=(1, 2, 3, 5)
     n_unknown = comb(n_states + k_max - 1, k_max)
     worst = dict.fromkeys(k_range, 0.0)
     collisions = 0
+    split = 0.0
     for i in range(instances):
         dists = [_random_dist(rng, low, high, max_atoms, min_atoms=2) for _ in range(n_states)]
-        if i % 2 == 1:
-            partner = find_partner(sketch, dists[0], rng, low, high)
-            if partner is not None:
-                dists[1] = partner.dist
-                collisions += 1
+        partner = find_partner(sketch, dists[0], rng, low, high) if i % 2 == 1 else None
+        if partner is not None:
+            dists[1] = partner.dist
+            collisions += 1
         grid = transition_grid(n_states, 2 * n_unknown + 10, rng)
         for k, v in existence_residuals(sketch, dists, k_range, grid).items():
             worst[k] = max(worst[k], v)
+        if partner is not None:
+            split = max(split, _split_gap(sketch, dists, grid))
     k_min = next((k for k in k_range if worst[k] <= tol), None)
+    degree = sketch.polynomial_degree
     existence = {"k": k_range, "max_rel_residual": [worst[k] for k in k_range], "tol": tol,
                  "k_min_unbiased": k_min, "instances": instances,
-                 "instances_with_equal_sketches": collisions, "n_states": n_states}
+                 "instances_with_equal_sketches": collisions, "n_states": n_states,
+                 "split_gap": split if collisions else None, "polynomial_degree": degree,
+                 "complete": degree is not None and k_max >= degree}
     certificate = worst[k_range[-1]] > tol
+    refuted_for = None
+    if certificate:
+        every_k = existence["complete"] or split > split_tol
+        refuted_for = "any k" if every_k else f"k <= {k_range[-1]}"
 
     # (a) the supplied estimator, and (c) the plug-in --------------------------------------
     mc = None
@@ -412,7 +459,7 @@ def check_unbiasedness(sketch: Sketch, rng: np.random.Generator, ks=(1, 2, 3, 5)
         inst.append((vals, p, sketch(mixture(etas, p).shift(r))))
     min_k = sketch.estimator_min_k
     if min_k is not None:
-        valid = [int(k) for k in ks if k >= min_k]
+        valid = [int(k) for k in ks if k >= min_k] or [int(min_k)]
         n_tests = max(1, len(valid) * instances * sketch.dim)
         z_crit = float(norm.ppf(1.0 - alpha / (2.0 * n_tests)))
         per_k = {}
@@ -446,8 +493,9 @@ def check_unbiasedness(sketch: Sketch, rng: np.random.Generator, ks=(1, 2, 3, 5)
         mc = {"ks": valid, "n_mc": n_mc, "alpha": alpha, "z_crit": z_crit,
               "max_abs_z": max_z, "all_ci_contain_0": mc_ok, "max_exact_rel_bias": max_exact,
               "exact_for_all_k": exact_all, "passed": passed, "per_k": per_k}
-        if not valid:
-            notes.append(f"no k in {tuple(ks)} reaches the estimator's minimum k = {min_k}")
+        if not any(k >= min_k for k in ks):
+            notes.append(f"no k in {tuple(ks)} reaches the estimator's minimum; tested at "
+                         f"k = {min_k}")
     else:
         plugin_bias = {}
         for k in ks:
@@ -460,18 +508,30 @@ def check_unbiasedness(sketch: Sketch, rng: np.random.Generator, ks=(1, 2, 3, 5)
                 float(np.max(np.abs(exact_expectation(sketch.plugin, vals, p, int(k)) - t)))
                 for vals, p, t in inst)
 
-    if certificate:
+    # an estimator that passes with more samples than k_max examined is no contradiction
+    beyond = mc is not None and mc["passed"] and min(mc["ks"]) > k_range[-1]
+    if certificate and not beyond:
         verdict = False
-        reason = (f"no unbiased estimator from k <= {k_range[-1]} samples exists: least-squares "
-                  f"residual {worst[k_range[-1]]:.2e} > {tol:.0e}")
+        reason = (f"not BU up to k = {k_range[-1]}: no unbiased estimator from k <= "
+                  f"{k_range[-1]} samples exists (least-squares residual "
+                  f"{worst[k_range[-1]]:.2e} > {tol:.0e})")
+        if existence["complete"]:
+            reason += (f"; a polynomial of degree {degree} in the law, so none from any k "
+                       f"either")
+        elif split > split_tol:
+            reason += (f"; the target moves by {split:.1e} while every sampled sketch keeps "
+                       f"its law, so none from any k either")
         if mc is not None and mc["passed"]:
             reason += "; WARNING: the supplied estimator passed (inconsistent)"
     elif mc is not None and mc["passed"]:
         verdict = True
         cmp = "<=" if mc["all_ci_contain_0"] else "> (MC false alarm; exact decides)"
         reason = (f"estimator unbiased (max |z| {mc['max_abs_z']:.2f} {cmp} "
-                  f"{mc['z_crit']:.2f}, exact bias {mc['max_exact_rel_bias']:.1e}); linear "
-                  f"system solvable from k = {k_min}")
+                  f"{mc['z_crit']:.2f}, exact bias {mc['max_exact_rel_bias']:.1e}) from "
+                  f"k = {min(mc['ks'])}; ")
+        reason += (f"linear system solvable from k = {k_min}" if k_min is not None else
+                   f"none exists from k <= {k_range[-1]} (residual {worst[k_range[-1]]:.1e})")
+        refuted_for = None
     elif mc is not None:
         verdict = None
         reason = (f"supplied estimator is biased (max |z| {mc['max_abs_z']:.1f}, exact bias "
@@ -481,4 +541,5 @@ def check_unbiasedness(sketch: Sketch, rng: np.random.Generator, ks=(1, 2, 3, 5)
         verdict = None
         reason = (f"no estimator supplied and no certificate up to k = {k_range[-1]} "
                   f"(residual {worst[k_range[-1]]:.1e})")
-    return UnbiasednessResult(sketch.name, verdict, reason, existence, mc, plugin_bias, notes)
+    return UnbiasednessResult(sketch.name, verdict, reason, existence, mc, plugin_bias, notes,
+                              int(k_range[-1]), refuted_for)

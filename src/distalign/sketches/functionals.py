@@ -112,6 +112,11 @@ class Sketch:
     linear: bool = False  # psi(eta) = E_eta[h(Z)] for some h
     description: str = ""
     estimator_min_k: int | None = None  # smallest k at which ``estimator`` is defined
+    # D where psi(sum_s P_s eta_s) is a polynomial of degree <= D in the weights P for all
+    # laws eta_s (D = 1: linear); None where it is not one or the degree is unknown. It is what
+    # lets :func:`~distalign.sketches.checks.check_unbiasedness` decide "not BU" for every k
+    # by solving at k = D alone.
+    polynomial_degree: int | None = None
 
     def values(self, dist: DiscreteDist) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -157,6 +162,7 @@ class LinearSketch(Sketch):
 
     linear = True
     estimator_min_k = 1
+    polynomial_degree = 1
 
     def estimator(self, samples) -> np.ndarray:
         s, single = _samples(samples, self.dim, 1)
@@ -273,6 +279,7 @@ class MomentPolynomialSketch(Sketch):
         self.linear = linear
         self.description = description
         self.degree = poly_degree(poly)
+        self.polynomial_degree = self.degree  # raw moments are linear in the mixture weights
         self.estimator_min_k = self.degree if to_raw is not None else None
         self._params = dict(params or {})
 
