@@ -384,3 +384,114 @@ def test_discounted_lookahead_weights_are_the_truncated_geometric_sums():
     assert torch.allclose(w, torch.tensor(expected, dtype=torch.float64))
     with pytest.raises(UserError, match="boundary zero"):
         lookahead_weights(T, L, boundary="mean", discount=g)
+
+
+# ----------------------------------------------------------------------------- CPL's soft labels
+
+
+def _cpl_biased_bce_transcribed(adv1, adv2, y_cpl, bias):
+    """CPL's ``biased_bce_with_logits`` written out from its formula, element by element, in
+    CPL's convention (y = 1 means the *second* segment is preferred):
+    loss = y * -log sigma(adv2 - bias adv1) + (1 - y) * -log sigma(adv1 - bias adv2)."""
+    out = []
+    for a1, a2, y in zip(adv1.tolist(), adv2.tolist(), y_cpl.tolist(), strict=True):
+        logit21 = a2 - bias * a1
+        logit12 = a1 - bias * a2
+        nlp21 = math.log1p(math.exp(-logit21)) if logit21 > -30 else -logit21
+        nlp12 = math.log1p(math.exp(-logit12)) if logit12 > -30 else -logit12
+        out.append(y * nlp21 + (1 - y) * nlp12)
+    return sum(out) / len(out)
+
+
+def test_soft_labels_with_lambda_use_cpls_biased_cross_entropy():
+    g = torch.Generator().manual_seed(13)
+    lp, ln = (torch.randn(6, 5, generator=g, dtype=DT) for _ in range(2))
+    y = torch.tensor([1.0, 0.9, 0.5, 0.3, 0.0, 0.75], dtype=DT)  # P(first preferred)
+    for lam, alpha in ((0.5, 0.1), (0.5, 1.0), (0.2, 2.0)):
+        fwd = cpl_logits(lp, ln, lam=lam, alpha=alpha)
+        rev = cpl_logits(ln, lp, lam=lam, alpha=alpha)
+        got = preference_loss(fwd, y, reverse_logits=rev)
+        # CPL's adv_i = alpha sum_t log pi(a_t|s_t); its y is P(second) = 1 - ours
+        want = _cpl_biased_bce_transcribed(alpha * lp.sum(1), alpha * ln.sum(1), 1 - y, lam)
+        assert got.item() == pytest.approx(want, rel=1e-12, abs=1e-12)
+        # ... which is not the plain BCE of sigma(S1 - lam S2) once a label is soft
+        assert abs(preference_loss(fwd, y).item() - want) > 1e-3
+        # hard labels, preferred first: the two forms are one loss
+        ones = torch.ones(6, dtype=DT)
+        torch.testing.assert_close(preference_loss(fwd, ones, reverse_logits=rev),
+                                   preference_loss(fwd, ones), rtol=1e-13, atol=1e-13)
+    # lam = 1: the reverse logit is -logit and the biased form is the plain BCE for every y
+    fwd, rev = cpl_logits(lp, ln, alpha=0.3), cpl_logits(ln, lp, alpha=0.3)
+    torch.testing.assert_close(preference_loss(fwd, y, reverse_logits=rev),
+                               preference_loss(fwd, y), rtol=1e-12, atol=1e-12)
+    with pytest.raises(UserError, match="reverse_logits"):
+        preference_loss(fwd, y, reverse_logits=rev[:3])
+
+
+def test_biased_cross_entropy_gradient_keeps_lambda_on_the_less_preferred_side():
+    """A tie (y = 0.5) is symmetric in the two segments: each term raises its own preferred
+    segment at full weight and lowers the other at weight lam, so both get the same net
+    gradient -(1 - lam) / 4 per step. The plain BCE of sigma(S1 - lam S2) sees the tie as
+    satisfied at S1 = S2 = 0 and gives no gradient at all."""
+    lp = torch.zeros(1, 3, dtype=DT, requires_grad=True)
+    ln = torch.zeros(1, 3, dtype=DT, requires_grad=True)
+    lam = 0.5
+    y = torch.tensor([0.5], dtype=DT)
+    preference_loss(cpl_logits(lp, ln, lam=lam), y,
+                    reverse_logits=cpl_logits(ln, lp, lam=lam)).backward()
+    torch.testing.assert_close(lp.grad, ln.grad)
+    torch.testing.assert_close(lp.grad, torch.full((1, 3), -(1 - lam) / 4, dtype=DT))
+    lp.grad = None
+    preference_loss(cpl_logits(lp, ln, lam=lam), y).backward()
+    assert torch.equal(lp.grad, torch.zeros(1, 3, dtype=DT))
+
+
+# ----------------------------------------------------------------------------- contrast
+
+
+def test_symmetric_contrast_scales_only_the_likelihood():
+    g = torch.Generator().manual_seed(14)
+    lp, ln, kp, kn = (torch.randn(4, 7, generator=g, dtype=DT) for _ in range(4))
+    for L, boundary in ((1, "zero"), (3, "mean"), (6, "zero")):
+        w = lookahead_weights(7, L, boundary, dtype=DT)
+        lit = ppl_logits(lp, ln, kp, kn, lam=0.5, L=L, alpha=0.1, boundary=boundary)
+        sym = ppl_logits(lp, ln, kp, kn, lam=0.5, L=L, alpha=0.1, boundary=boundary,
+                         contrast="symmetric")
+        # App. C.3 literally: lam on the whole less-preferred score
+        torch.testing.assert_close(lit, 0.1 * ((lp.sum(1) - 0.5 * ln.sum(1))
+                                               + (w * (0.5 * kn - kp)).sum(1)))
+        # symmetric: the contrast -KL+ + KL- unscaled
+        torch.testing.assert_close(sym, 0.1 * ((lp.sum(1) - 0.5 * ln.sum(1))
+                                               + (w * (kn - kp)).sum(1)))
+        # at lam = 1 the readings coincide
+        torch.testing.assert_close(
+            ppl_logits(lp, ln, kp, kn, L=L, boundary=boundary),
+            ppl_logits(lp, ln, kp, kn, L=L, boundary=boundary, contrast="symmetric"))
+    # the same choice for the exact regret model and for PPL-d
+    from distalign.preference.losses import regret_logits
+
+    torch.testing.assert_close(regret_logits(lp, ln, kp, kn, lam=0.5, contrast="symmetric"),
+                               (lp - kp).sum(1) - 0.5 * ln.sum(1) + kn.sum(1))
+    torch.testing.assert_close(regret_logits(lp, ln, kp, kn, lam=0.5),
+                               (lp - kp).sum(1) - 0.5 * (ln - kn).sum(1))
+    torch.testing.assert_close(
+        ppl_deterministic_logits(lp, ln, lam=0.5, L=2, contrast="symmetric"),
+        ppl_logits(lp, ln, -lp, -ln, lam=0.5, L=2, contrast="symmetric"))
+    with pytest.raises(UserError, match="contrast"):
+        ppl_logits(lp, ln, kp, kn, contrast="both")
+
+
+def test_literal_contrast_nets_a_pull_towards_the_preferred_behaviour():
+    """Finding (2) of the contrast note: with both segments' labels equal to one policy q,
+    the literal contrast at lam < 1 leaves -(1 - lam) KL(q || pi_psi) in the logit, so its
+    gradient pulls pi_psi towards q; the symmetric one leaves no KL term at all."""
+    q = torch.tensor([[0.7, 0.2, 0.1]], dtype=DT).expand(4, 3)
+    theta = torch.zeros(4, 3, dtype=DT, requires_grad=True)
+    logp_all = torch.log_softmax(theta, -1)
+    kl = categorical_kl(q, logp_all)[None]  # (1, T = 4)
+    zeros = torch.zeros(1, 4, dtype=DT)
+    lit = ppl_logits(zeros, zeros, kl, kl, lam=0.5, L=1)
+    sym = ppl_logits(zeros, zeros, kl, kl, lam=0.5, L=1, contrast="symmetric")
+    assert lit.item() < 0 and sym.item() == pytest.approx(0.0, abs=1e-14)
+    (-lit).backward()  # maximising the logit (hard label, first preferred)
+    assert (theta.grad[1:, 0] < 0).all()  # descent raises the logit of q's favourite action

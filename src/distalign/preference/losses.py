@@ -16,8 +16,15 @@ Conventions, one everywhere:
   slot, and :func:`preference_loss` is the binary cross-entropy of sigma(logit) against y.
   With ``lam != 1`` (CPL's asymmetric regulariser, App. C.3) the model is *not* symmetric
   under swapping the two segments: logit(a, b) != -logit(b, a). Datasets with hard labels
-  should therefore present the preferred segment first (then y = 1 and the loss is exactly
-  Eq. 5.1); soft labels are used with the asymmetric logit as is.
+  present the preferred segment first (then y = 1 and the loss is exactly Eq. 5.1). For
+  soft labels pass the reverse logit logit(b, a) as well: :func:`preference_loss` then
+  uses CPL's own biased cross-entropy, y softplus(-logit(a, b)) + (1 - y) softplus(-logit(b,
+  a)), which keeps lam on whichever segment is the less-preferred one of each term (CPL's
+  ``biased_bce_with_logits``). For y = 1 the two losses are the same number.
+* **Where lam sits in PPL (contrast).** App. C.3 multiplies the whole less-preferred score
+  by lam, KL term included (``contrast="literal"``); ``contrast="symmetric"`` puts lam on
+  the likelihood term only and keeps the contrastive KL -KL+ + KL- unscaled. The two
+  coincide at lam = 1. docs/algorithms/preference-contrast.md writes both out.
 * **Temperature alpha sits inside the logit.** Eq. 5.1 prints -alpha E[log sigma(...)], i.e.
   alpha as a mere loss scale. The regret model it comes from (Eq. 5.2-5.3:
   -Reg = alpha (log pi* - D_KL)), the PPL objective of §5.2.1 and CPL's own paper put alpha
@@ -41,6 +48,7 @@ import torch.nn.functional as F
 from distalign.errors import require
 
 BOUNDARIES = ("zero", "mean")
+CONTRASTS = ("literal", "symmetric")
 _PROB_ATOL = 1e-4  # tolerance on sum_a p(a) = 1 (float32 sums of a few hundred actions)
 
 
@@ -76,6 +84,16 @@ def _positive(x: float, name: str) -> None:
 def _nonnegative(x: float, name: str) -> None:
     require(isinstance(x, int | float) and not isinstance(x, bool), f"{name} must be a number")
     require(math.isfinite(x) and x >= 0, f"{name} must be finite and >= 0, got {x}")
+
+
+def _contrast(contrast: str) -> None:
+    require(contrast in CONTRASTS, f"contrast must be one of {CONTRASTS}, got {contrast!r}")
+
+
+def _kl_weight(lam: float, contrast: str) -> float:
+    """The weight of the less-preferred KL term: lam read literally (App. C.3), 1 otherwise."""
+    _contrast(contrast)
+    return lam if contrast == "literal" else 1.0
 
 
 def _horizon(L: int) -> None:
@@ -278,12 +296,15 @@ def contrastive_kl(
     L: int = 1,
     boundary: str = "zero",
     discount: float | None = None,
+    contrast: str = "literal",
 ) -> torch.Tensor:
     """Contrastive KL regularisation R summed over the segment (§5.2.3, App. C.3 PPL(lambda)).
 
-    sum_t (1/L) sum_{l=1}^L ( -kl_pos[t+l] + lam * kl_neg[t+l] ) = sum_j w_j (-kl_pos_j +
-    lam kl_neg_j) with w from :func:`lookahead_weights`, so there is no loop over t. It pulls
-    pi_psi towards the preferred segment's behaviour policy and away from the other one's.
+    sum_t (1/L) sum_{l=1}^L ( -kl_pos[t+l] + c * kl_neg[t+l] ) = sum_j w_j (-kl_pos_j +
+    c kl_neg_j) with w from :func:`lookahead_weights`, so there is no loop over t; c = lam
+    for ``contrast="literal"`` (App. C.3's PPL(lambda)) and c = 1 for ``"symmetric"``. It
+    pulls pi_psi towards the preferred segment's behaviour policy and away from the other
+    one's; with c = lam < 1 the pull wins by (1 - lam) KL(pi+ || pi_psi).
     Not multiplied by alpha (:func:`ppl_logits` does that).
 
     Args:
@@ -295,9 +316,10 @@ def contrastive_kl(
     """
     _B, T = _segments("kl_pos, kl_neg", kl_pos, kl_neg)
     _nonnegative(lam, "lam")
+    c = _kl_weight(lam, contrast)
     w = lookahead_weights(T, L, boundary, dtype=kl_pos.dtype, device=kl_pos.device,
                           discount=discount)
-    return ((lam * kl_neg - kl_pos) * w).sum(-1)
+    return ((c * kl_neg - kl_pos) * w).sum(-1)
 
 
 # --------------------------------------------------------------------------- logits
@@ -367,17 +389,22 @@ def ppl_logits(
     alpha: float = 1.0,
     boundary: str = "zero",
     discount: float | None = None,
+    contrast: str = "literal",
 ) -> torch.Tensor:
     """PPL(lambda) logit (App. C.3; the negative-regret model of Eq. 5.3 and §5.2.3).
 
     alpha * [ sum_t (logp_pos_t - lam logp_neg_t)
-              + sum_t (1/L) sum_{l=1}^L (-kl_pos_{t+l} + lam kl_neg_{t+l}) ],
+              + sum_t (1/L) sum_{l=1}^L (-kl_pos_{t+l} + c kl_neg_{t+l}) ],
+
+    c = lam (``contrast="literal"``) or 1 (``"symmetric"``),
 
     where kl_*[b, t] = KL(pi_label(.|s_t) || pi_psi(.|s_t)) for the segment's policy label.
     Eq. 5.3 writes -Reg = alpha (log pi* - D_KL-bar): the likelihood term is CPL's and the
     sequential KL (Thm 5.2.4) is approximated by the L-step look-ahead of
-    :func:`lookahead_weights` (gamma = 1, as in Table C.3). lam scales the whole
-    less-preferred score (likelihood and KL alike), as in App. C.3. L = 0 returns
+    :func:`lookahead_weights` (gamma = 1, as in Table C.3). With the literal contrast lam
+    scales the whole less-preferred score (likelihood and KL alike), as App. C.3 prints it;
+    the symmetric contrast scales only the likelihood, CPL's regulariser, and leaves the
+    regret's KL part as Eq. 5.3 has it. L = 0 returns
     :func:`cpl_logits` exactly (the kl tensors are shape-checked but not used).
 
     Args:
@@ -390,12 +417,13 @@ def ppl_logits(
     """
     _segments("logp_pos, logp_neg, kl_pos, kl_neg", logp_pos, logp_neg, kl_pos, kl_neg)
     _horizon(L)
+    _contrast(contrast)
     require(boundary in BOUNDARIES, f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
     cpl = cpl_logits(logp_pos, logp_neg, lam=lam, alpha=alpha)
     if L == 0:
         return cpl
     return cpl + alpha * contrastive_kl(kl_pos, kl_neg, lam=lam, L=L, boundary=boundary,
-                                        discount=discount)
+                                        discount=discount, contrast=contrast)
 
 
 def regret_logits(
@@ -405,10 +433,14 @@ def regret_logits(
     seqkl_neg: torch.Tensor,
     lam: float = 1.0,
     alpha: float = 1.0,
+    contrast: str = "literal",
 ) -> torch.Tensor:
     """The exact regret-based logit of §5.2.2 / Eq. 5.3 with pi_psi in the place of pi*:
 
-    alpha * sum_t [(logp_pos_t - D-bar_pos_t) - lam (logp_neg_t - D-bar_neg_t)],
+    alpha * sum_t [(logp_pos_t - D-bar_pos_t) - lam logp_neg_t + c D-bar_neg_t],
+
+    with c = lam (``contrast="literal"``: lam times the whole less-preferred regret, App. C.3)
+    or c = 1 (``"symmetric"``: lam on the likelihood part only),
 
     where D-bar_*[b, t] = D-bar(pi_label || pi_psi; s_t, a_t) is the *sequential* forward KL
     of Thm 5.2.4 (discounted, over the label policy's own rollouts, not truncated to the
@@ -426,7 +458,9 @@ def regret_logits(
               seqkl_neg)
     _nonnegative(lam, "lam")
     _positive(alpha, "alpha")
-    return alpha * ((logp_pos - seqkl_pos).sum(-1) - lam * (logp_neg - seqkl_neg).sum(-1))
+    c = _kl_weight(lam, contrast)
+    return alpha * ((logp_pos - seqkl_pos).sum(-1) - lam * logp_neg.sum(-1)
+                    + c * seqkl_neg.sum(-1))
 
 
 def ppl_deterministic_logits(
@@ -436,6 +470,7 @@ def ppl_deterministic_logits(
     L: int = 1,
     alpha: float = 1.0,
     boundary: str = "zero",
+    contrast: str = "literal",
 ) -> torch.Tensor:
     """PPL-d logit: PPL with deterministic pseudo-labels delta_{a_t} (Alg. 4 lines 4-5).
 
@@ -453,7 +488,8 @@ def ppl_deterministic_logits(
     """
     _segments("logp_pos, logp_neg", logp_pos, logp_neg)
     return ppl_logits(
-        logp_pos, logp_neg, -logp_pos, -logp_neg, lam=lam, L=L, alpha=alpha, boundary=boundary
+        logp_pos, logp_neg, -logp_pos, -logp_neg, lam=lam, L=L, alpha=alpha, boundary=boundary,
+        contrast=contrast,
     )
 
 
@@ -461,19 +497,33 @@ def ppl_deterministic_logits(
 
 
 def preference_loss(
-    logits: torch.Tensor, labels: torch.Tensor, scale: float = 1.0
+    logits: torch.Tensor, labels: torch.Tensor, scale: float = 1.0,
+    reverse_logits: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """scale * mean_b BCE(sigma(logit_b), y_b) = -scale * mean [y log s + (1 - y) log(1 - s)].
+    """The Bradley-Terry cross-entropy of §5.1.1 with soft labels y = P(first > second).
 
-    The Bradley-Terry cross-entropy of §5.1.1 with soft labels y = P(first > second) (a hard
-    y = 1 with the preferred segment first gives Eq. 5.1 / L_PPL). Computed with
-    ``binary_cross_entropy_with_logits``, stable for large |logit|. ``scale`` multiplies the
-    loss: the "alpha outside the log-sigmoid" reading of Eq. 5.1 is alpha = 1 in the logits
-    and scale = alpha here.
+    Without ``reverse_logits``: scale * mean_b BCE(sigma(logit_b), y_b)
+    = -scale * mean [y log s + (1 - y) log(1 - s)]; a hard y = 1 with the preferred segment
+    first gives Eq. 5.1 / L_PPL. Computed with ``binary_cross_entropy_with_logits``, stable
+    for large |logit|. ``scale`` multiplies the loss: the "alpha outside the log-sigmoid"
+    reading of Eq. 5.1 is alpha = 1 in the logits and scale = alpha here.
+
+    With ``reverse_logits`` (the same model's logit with the two segments swapped,
+    S(second) - lam S(first)): CPL's biased cross-entropy (Eq. 5.1 as CPL's
+    ``biased_bce_with_logits`` implements it for soft labels),
+
+        scale * mean [ y softplus(-logit) + (1 - y) softplus(-reverse_logit) ],
+
+    so each term puts the asymmetric lam on its own less-preferred segment. With lam != 1 the
+    plain form, BCE(sigma(S1 - lam S2), y), keeps lam on the second segment even in the
+    (1 - y) term where that segment is the preferred one: for soft labels it is not CPL's
+    loss. The two forms are the same number when y = 1 (hard labels, preferred first) and,
+    for every y, when lam = 1 (then reverse_logit = -logit).
 
     Args:
         logits: (B,) from :func:`cpl_logits`, :func:`ppl_logits`, ... (first in the pos slot).
         labels: (B,) in [0, 1].
+        reverse_logits: optional (B,) the same logits with first and second swapped.
 
     Returns:
         () the mean loss over pairs.
@@ -490,7 +540,16 @@ def preference_loss(
     y = labels.to(dtype=logits.dtype, device=logits.device)
     with torch.no_grad():
         require(bool(((y >= 0) & (y <= 1)).all()), "labels must lie in [0, 1]")
-    return scale * F.binary_cross_entropy_with_logits(logits, y)
+    if reverse_logits is None:
+        return scale * F.binary_cross_entropy_with_logits(logits, y)
+    _tensor(reverse_logits, "reverse_logits")
+    require(reverse_logits.shape == logits.shape,
+            f"reverse_logits {tuple(reverse_logits.shape)} and logits "
+            f"{tuple(logits.shape)} must both be (B,)")
+    ones = torch.ones_like(logits)
+    fwd = F.binary_cross_entropy_with_logits(logits, ones, reduction="none")
+    rev = F.binary_cross_entropy_with_logits(reverse_logits, ones, reduction="none")
+    return scale * (y * fwd + (1 - y) * rev).mean()
 
 
 def bc_loss(logp: torch.Tensor) -> torch.Tensor:
