@@ -10,6 +10,10 @@ Sections (``--only`` picks some, repeatable; default all):
 * ``cartpole`` single-seed QR-DQN on CartPole-v1, distalign vs ``sb3_contrib.QRDQN`` with the
                same settings: agent steps/s (floor 2x, goal 5x) and greedy evaluation return.
 * ``overhead`` PQR's per-step cost over QR-DQN's on N-Chain, R = 1 and R = 32 (floor < 5 %).
+* ``streams``  the CPU cost of drawing run by run (per-run random streams, docs/seeds.md)
+               instead of one batch-wide draw of the same shape: the learner's draws of one
+               N-Chain step (replay indices, epsilon-greedy, PQR's Dirichlet chunk) and the
+               N-Chain rewards, per step, at R = 1 and R = 32, beside a training step's cost.
 * ``memory``   peak RSS of a LunarLander-setting training run in a fresh process (floor 1 GiB).
 * ``study``    wall time of the ``quick`` Table 3.1 study (floor 900 s, goal 300 s); with
                ``--quick`` the ``smoke`` preset instead.
@@ -41,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-SECTIONS = ("loss", "cartpole", "overhead", "memory", "study")
+SECTIONS = ("loss", "cartpole", "overhead", "streams", "memory", "study")
 DEFAULT_OUT = Path("benchmarks/results/bench_nchain.json")
 GIB = 1024**3
 
@@ -463,19 +467,28 @@ def bench_overhead(rep: Report, quick: bool) -> None:
              f"{reps[1]} (R=1) / {reps[32]} (R=32) interleaved repetitions; steps/s = agent "
              "steps / median training-loop time; the floor is judged on the medians, the "
              "min-based figure is the least load-sensitive estimate")
+    rep.note("overhead", "steps per CPU-second: agent steps / CPU time of the whole train() "
+             "call (construction included; one torch thread, so CPU time is compute time), "
+             "less sensitive than wall time to other processes on a shared machine")
     _warm_numba()
     for r_runs, n_rep in reps.items():
         secs: dict[str, list[float]] = {"qrdqn": [], "pqr": []}
+        cpu: dict[str, list[float]] = {"qrdqn": [], "pqr": []}
         for i in range(n_rep):
             for algo in secs:
                 cfg = AgentConfig(algo=algo)
                 seeds = [100 * i + k for k in range(r_runs)]
+                c0 = time.process_time()
                 _, log = train([cfg] * r_runs, "nchain", seeds, steps, progress=False)
+                cpu[algo].append(time.process_time() - c0)
                 secs[algo].append(log.seconds)
         med = {a: statistics.median(v) for a, v in secs.items()}
         for algo in secs:
             rep.add("overhead", f"{algo} R={r_runs} agent steps/s", steps / med[algo], "steps/s",
                     algo=algo, runs=r_runs, steps=steps, seconds=secs[algo])
+            rep.add("overhead", f"{algo} R={r_runs} agent steps per CPU-second",
+                    steps / statistics.median(cpu[algo]), "steps/s", algo=algo, runs=r_runs,
+                    steps=steps, cpu_seconds=cpu[algo])
         over = 100.0 * (med["pqr"] / med["qrdqn"] - 1.0)
         rep.add("overhead", f"PQR per-step overhead over QR-DQN R={r_runs}", over, "%",
                 floor="< 5%", ok=over < 5.0, runs=r_runs, steps=steps, estimator="median")
@@ -483,6 +496,98 @@ def bench_overhead(rep: Report, quick: bool) -> None:
             over_min = 100.0 * (min(secs["pqr"]) / min(secs["qrdqn"]) - 1.0)
             rep.add("overhead", f"PQR overhead R={r_runs} (min of repetitions)", over_min, "%",
                     runs=r_runs, steps=steps, estimator="min")
+
+
+# ----------------------------------------------------------------------------- 3b. streams
+def _cpu_us(fn: Callable[[], object], n: int, reps: int = 5) -> float:
+    """Least CPU time per call over ``reps`` batches of ``n`` calls, in microseconds (CPU
+    time and the minimum: the figures least disturbed by other processes)."""
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.process_time()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.process_time() - t0) / n)
+    return 1e6 * best
+
+
+def _stream_draws(r_runs: int, cfg) -> tuple[dict, dict]:
+    """One N-Chain step's draws for R runs: run by run from R generators (what the learner
+    and the environment do) and as one batch-wide call of the same shape (what they did)."""
+    from distalign.distributional import criteria as C
+    from distalign.distributional.agent import DIRICHLET_CHUNK
+    from distalign.distributional.replay import sample_indices
+    from distalign.envs.nchain import _draw_end_rewards
+    from distalign.streams import TRAIN, RunGenerators
+
+    gens = RunGenerators(list(range(r_runs)), TRAIN)
+    g = torch.Generator().manual_seed(0)
+    rngs = [np.random.default_rng(k) for k in range(r_runs)]
+    one = np.random.default_rng(0)
+    states = np.full(r_runs, 4)  # every chain acting in s4: the most draws a step can make
+    left, mode_a, mode_b = np.full(r_runs, 10.0), np.full(r_runs, 5.0), np.full(r_runs, 13.0)
+    std = np.full(r_runs, 0.1)
+    b, n = cfg.batch_size, cfg.n_quantiles
+
+    def env_shared():
+        u, z = one.random(r_runs), one.standard_normal(r_runs)
+        return np.where(states == 0, left, np.where(u < 0.5, mode_a, mode_b)) + std * z
+
+    per_run = {
+        "replay indices": lambda: sample_indices(5000, r_runs, b, gens),
+        "epsilon-greedy": lambda: (gens.rand(), gens.randint(6)),
+        "dirichlet chunk": lambda: gens.each(
+            lambda x: C.sample_dirichlet(x, cfg.beta, n, (DIRICHLET_CHUNK,)), dim=1),
+        "nchain rewards": lambda: _draw_end_rewards(rngs, states, left, mode_a, mode_b, std),
+    }
+    shared = {
+        "replay indices": lambda: torch.randint(0, 5000, (r_runs, b), generator=g),
+        "epsilon-greedy": lambda: (torch.rand(r_runs, generator=g),
+                                   torch.randint(0, 6, (r_runs,), generator=g)),
+        "dirichlet chunk": lambda: C.sample_dirichlet(g, cfg.beta, n,
+                                                      (DIRICHLET_CHUNK, r_runs)),
+        "nchain rewards": env_shared,
+    }
+    return per_run, shared
+
+
+def bench_streams(rep: Report, quick: bool) -> None:
+    """What per-run streams cost per agent step: the same draws, run by run from R generators
+    (``distalign.streams.RunGenerators``) vs one batch-wide call of the same shape from one
+    generator, at Table A.1's N-Chain setting (batch 64, N = 200, 6 actions; the Dirichlet
+    chunk, drawn every 256 steps, amortised per step) and the N-Chain rewards (every chain in
+    an end state, drawn chain by chain vs vectorised). A QR-DQN training step (CPU time) is
+    the scale; the extra cost is the sum over the draws of one step, an upper bound (a step
+    makes either the epsilon-greedy or the PQR draws, and rewards only at episode ends)."""
+    from distalign.distributional.agent import DIRICHLET_CHUNK
+    from distalign.distributional.config import AgentConfig
+    from distalign.distributional.trainer import train
+
+    cfg = AgentConfig()
+    n = 200 if quick else 1000
+    rep.note("streams", f"least CPU time per call of {n} calls (5 batches; the Dirichlet "
+             "chunk: n / 50 calls, divided by 256 steps); 'one stream' is one batch-wide draw "
+             "of the same shape")
+    for r_runs in (1, 32):
+        per_run, shared = _stream_draws(r_runs, cfg)
+        extra = 0.0
+        for what in per_run:
+            chunk = what.startswith("dirichlet")
+            calls, scale = (max(1, n // 50), 1.0 / DIRICHLET_CHUNK) if chunk else (n, 1.0)
+            a = _cpu_us(per_run[what], calls) * scale
+            b = _cpu_us(shared[what], calls) * scale
+            extra += a - b
+            rep.add("streams", f"R={r_runs} {what}: per-run", a, "us/step", runs=r_runs)
+            rep.add("streams", f"R={r_runs} {what}: one stream", b, "us/step", runs=r_runs)
+        steps = 300 if quick else 1000
+        t0 = time.process_time()
+        train([cfg.replace(start_steps=50)] * r_runs, "nchain", list(range(r_runs)), steps,
+              progress=False)
+        step_us = 1e6 * (time.process_time() - t0) / steps
+        rep.add("streams", f"R={r_runs} QR-DQN training step (CPU)", step_us, "us/step",
+                runs=r_runs, steps=steps)
+        rep.add("streams", f"R={r_runs} per-run streams' extra cost per step", extra,
+                "us/step", runs=r_runs, share_of_step_pct=round(100 * extra / step_us, 2))
 
 
 # -------------------------------------------------------------------------------- 4. memory
@@ -646,6 +751,7 @@ def main(argv: list[str] | None = None) -> int:
                "cartpole": lambda: bench_cartpole(rep, args.quick, args.cartpole_threads,
                                                   args.cartpole_all),
                "overhead": lambda: bench_overhead(rep, args.quick),
+               "streams": lambda: bench_streams(rep, args.quick),
                "memory": lambda: bench_memory(rep, args.quick),
                "study": lambda: bench_study(rep, args.quick, args.study_out)}
     for name in sections:

@@ -63,6 +63,9 @@ STUDIES = {
     "ppl-metaworld": ("ppl_metaworld", "run_ppl_metaworld",
                       "Table 5.2 / Fig. 5.5 on generated MetaWorld data: SFT, CPL, PPL, "
                       "PPL-det, P-IQL"),
+    "controls": ("controls", "run_controls",
+                 "positive controls: QR-DQN vs rl-baselines3-zoo's benchmark on CartPole-v1 "
+                 "and LunarLander (zoo hyperparameters and budget)"),
     "lunarlander": ("deep_pqr", "run_lunarlander",
                     "Fig. 3.8: PQR, p-DLTV, DLTV, QR-DQN on LunarLander-v3 (the text's v2)"),
     "minatar": ("deep_pqr", "run_minatar", "MinAtar's five games: PQR, QR-DQN, IQN, DLTV"),

@@ -16,7 +16,6 @@ import torch
 from torch import nn
 
 from distalign.distributional.networks import (
-    CONV_IMPLS,
     HEADS,
     TORSOS,
     BatchedMinAtarCNN,
@@ -162,21 +161,6 @@ def test_runs_in_a_batch_do_not_mix_exactly(torso, head):
     assert not torch.equal(y2[1], y[1])  # the other runs did change
     for (name, a), (_, b) in zip(grads, grads2, strict=True):
         assert torch.equal(a[0], b[0]), name
-
-
-@pytest.mark.parametrize("torso", ["nature", "minatar"])
-@pytest.mark.parametrize("impl", [i for i in CONV_IMPLS if i != "loop"])
-def test_conv_implementations_agree(torso, impl):
-    x, taus = _inputs(torso, 3)
-    nets = {i: _net(torso, "quantile", [1, 2, 3], conv_impl=i) for i in ("loop", impl)}
-    ys = {}
-    for i, net in nets.items():
-        ys[i] = net(x)
-        _loss(ys[i]).backward()
-    torch.testing.assert_close(ys[impl], ys["loop"], rtol=1e-5, atol=1e-6)
-    for pa, pb in zip(nets["loop"].parameters(), nets[impl].parameters(), strict=True):
-        assert torch.equal(pa, pb)
-        torch.testing.assert_close(pb.grad, pa.grad, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.parametrize(("torso", "head"), COMBOS)
@@ -464,7 +448,6 @@ def test_quantile_mlp_first_values_pinned():
 
 
 @pytest.mark.parametrize("kwargs", [dict(torso="resnet"), dict(head="c51"), dict(init="xavier"),
-                                    dict(conv_impl="fft", torso="nature"),
                                     dict(torso="nature", obs_shape=(4, 84)),
                                     dict(torso="nature", obs_shape=(4, 20, 20)),
                                     dict(obs_shape=()), dict(seeds=[]),

@@ -131,19 +131,19 @@ def test_iqn_loss_matches_pairwise_definition():
         agent.replay.add(torch.as_tensor(o), torch.as_tensor(rng.integers(0, 2, 1)),
                          torch.as_tensor(rng.standard_normal(1), dtype=torch.float32),
                          torch.as_tensor(o2), torch.as_tensor([0.0]))
-    state = agent.gen.get_state()
-    obs, act, rew, nxt, term = agent.replay.sample(4, agent.gen)
+    state = agent.gens.get_state()
+    obs, act, rew, nxt, term = agent.replay.sample(4, agent.gens)
     loss = agent._iqn_loss(obs, act, rew, nxt, term)
     # replay the draws by hand
-    agent.gen.set_state(state)
-    agent.replay.sample(4, agent.gen)
+    agent.gens.set_state(state)
+    agent.replay.sample(4, agent.gens)
     with torch.no_grad():
-        tk = torch.rand((1, 4, 2), generator=agent.gen)
+        tk = torch.rand((1, 4, 2), generator=agent.gens[0])
         a_star = agent.target_net(nxt, tk).mean(-1).argmax(-1)
-        tp = torch.rand((1, 4, 3), generator=agent.gen)
+        tp = torch.rand((1, 4, 3), generator=agent.gens[0])
         z = agent.target_net(nxt, tp)[0, torch.arange(4), a_star[0]]  # (B, N')
         target = rew[0, :, None] + cfg.gamma * z
-    taus = torch.rand((1, 4, 5), generator=agent.gen)
+    taus = torch.rand((1, 4, 5), generator=agent.gens[0])
     pred = agent.net(obs, taus)[0, torch.arange(4), act[0]]  # (B, N)
     u = target[:, None, :] - pred[:, :, None]
     huber = torch.where(u.abs() <= 1, 0.5 * u**2, u.abs() - 0.5)

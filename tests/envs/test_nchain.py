@@ -186,6 +186,49 @@ def test_vector_env_reproduces_the_single_env_draw_for_draw() -> None:
     assert ended_count > 10
 
 
+def test_each_chain_draws_from_its_own_seed_whatever_the_others_do() -> None:
+    """Chain r of a vector env seeded [s_0, ..., s_R-1] is NChainEnv reset with s_r, draw for
+    draw, while the other chains take other actions (and end their episodes at other times);
+    an int seed s means s + r for chain r (gymnasium's vector convention)."""
+    spec = NChainSpec(right_modes=(3.0, 15.0), max_steps=7)
+    single = NChainEnv(spec)
+    single.reset(seed=123)
+    venv = NChainVectorEnv([NChainSpec(), spec, NChainSpec(left_mean=2.0)], seed=[5, 123, 9])
+    venv.reset()
+    same = NChainVectorEnv([spec] * 3, seed=121)  # chain 2 is seed 123
+    same.reset()
+    rng = np.random.default_rng(1)
+    paid = 0
+    for _ in range(400):
+        a = rng.integers(6, size=3)
+        r, te, tr = single.step(int(a[1]))[1:4]
+        vr, vte, vtr = venv.step(a)[1:4]
+        assert (r, te, tr) == (vr[1], vte[1], vtr[1])
+        assert same.step(np.array([a[2], a[0], a[1]]))[1][2] == r
+        paid += r != 0.0
+        if te or tr:
+            single.reset()
+    assert paid > 10
+
+
+def test_vector_env_seed_validation_and_reseeding() -> None:
+    with pytest.raises(UserError, match="one per chain"):
+        NChainVectorEnv([NChainSpec()] * 2, seed=[1, 2, 3])
+    with pytest.raises(UserError, match="one per chain"):
+        NChainVectorEnv([NChainSpec()] * 2, seed=[1, True])
+    venv = NChainVectorEnv([NChainSpec()] * 2, seed=[4, 4])
+
+    def end_rewards(env: NChainVectorEnv) -> np.ndarray:
+        env.states[:] = 4
+        return env.step(np.zeros(2, dtype=np.int64))[1]
+
+    first = end_rewards(venv)
+    assert first[0] == first[1]  # the same seed: the same stream
+    venv.reset(seed=[4, 7])
+    again = end_rewards(venv)
+    assert again[0] == first[0] and again[1] != first[1]
+
+
 def test_vector_env_same_step_autoreset_semantics() -> None:
     specs = [NChainSpec(), NChainSpec(right_modes=(8.0, 10.0)), NChainSpec(max_steps=2)]
     venv = NChainVectorEnv(specs, seed=0)

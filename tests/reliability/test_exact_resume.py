@@ -1,6 +1,6 @@
 """A run resumed from a checkpoint is the run that was never interrupted (issue 17, section 7).
 
-N-Chain's state (chain positions, step counters, the shared generator) and the loop's
+N-Chain's state (chain positions, step counters, every chain's generator) and the loop's
 episodes and loss average in progress are saved with the agent, so resuming gives the same
 actions, episode returns, losses and evaluations, bit for bit: both runs execute the same ops
 on the same shapes in the same kind of process, so equality is exact, not approximate.
@@ -59,7 +59,8 @@ def test_resume_after_a_kill_equals_the_uninterrupted_run(tmp_path, algo):
     cfg = AgentConfig(algo=algo, **SMALL)
     kw = dict(progress=False, checkpoint_interval=100, log_every=50, eval_interval=50,
               eval_episodes=1)
-    runs, seeds = [cfg] * 2, [0, 1]
+    # seeds whose runs (of either algorithm) are away from s2 at the checkpoint (asserted)
+    runs, seeds = [cfg] * 2, [1, 5]
     _, ref = train(runs, "nchain", seeds, 300, checkpoint=tmp_path / "ref.pt", **kw)
 
     def kill_at_250(t, scores):

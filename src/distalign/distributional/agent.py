@@ -31,6 +31,7 @@ from distalign.distributional.losses import midpoint_taus, quantile_huber_loss
 from distalign.distributional.networks import BatchedQuantileMLP, build_network, torso_for
 from distalign.distributional.replay import FrameStackReplay, RunReplay
 from distalign.errors import UserError, require
+from distalign.streams import EVAL, TRAIN, RunGenerators
 
 
 def obs_layout(space: spaces.Space) -> tuple[bool, int, tuple[int, ...]]:
@@ -135,7 +136,12 @@ DIRICHLET_CHUNK = 256  # PQR perturbation draws made at once (see _next_dirichle
 
 
 class QuantileAgent:
-    """R synchronous, independent quantile learners sharing one set of tensor ops."""
+    """R synchronous, independent quantile learners sharing one set of tensor ops.
+
+    Run r's randomness comes from its own seed only (``seeds[r]``): its initial weights
+    (``networks``), its training stream ``gens[r]`` and its evaluation stream
+    ``eval_gens[r]`` (``distalign.streams``, ``docs/seeds.md``). So run r makes the draws the
+    same seed makes alone, whatever R and its batch-mates are."""
 
     def __init__(self, configs: list[AgentConfig], obs_space: spaces.Space, n_actions: int,
                  seeds: list[int], capacity: int):
@@ -162,17 +168,20 @@ class QuantileAgent:
         self.net = build_network(torso, "iqn" if self.iqn else "quantile",
                                  (in_dim,) if self.discrete_obs else obs_shape, n_actions,
                                  base.n_quantiles, base.hidden, seeds, self.device,
-                                 base.iqn_embedding)
+                                 base.iqn_embedding, init=base.init)
         self.target_net = copy.deepcopy(self.net).requires_grad_(False)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=base.lr, eps=base.adam_eps,
                                     fused=True)
         self.taus = midpoint_taus(base.n_quantiles, device=self.device)
         self.c = torch.tensor([cfg.c for cfg in configs], dtype=torch.float64)
         self.delta0 = torch.tensor([cfg.delta0 for cfg in configs], dtype=torch.float64)
-        mix = np.random.SeedSequence([int(s) for s in seeds]).generate_state(1)[0]
-        self.gen = torch.Generator().manual_seed(int(mix))
-        # Evaluation draws from its own stream, so evaluating never changes training.
-        self.eval_gen = torch.Generator().manual_seed(int(mix) + 1)
+        # One random stream per run, derived from its own seed (distalign.streams), so a
+        # run's draws do not depend on its batch-mates: run r of a batch draws what the same
+        # seed draws alone. Evaluation has its own streams, so evaluating never changes
+        # training; see reset_eval_streams for why they restart at every evaluation.
+        self.seeds = [int(s) for s in seeds]
+        self.gens = RunGenerators(self.seeds, TRAIN)
+        self.eval_gens = RunGenerators(self.seeds, EVAL, 0)
         cap = max(1, min(base.memory_size, capacity))
         if lay.frame_stack:
             # Atari frame stacks share 3 of 4 frames with their neighbours: storing each frame
@@ -206,17 +215,18 @@ class QuantileAgent:
             return obs  # conv torsos take (R, K, C, H, W) as stored (uint8 frames scaled there)
         return obs.reshape(*obs.shape[:2], -1).float()
 
-    def _levels(self, obs: torch.Tensor, m: int, gen: torch.Generator | None = None):
-        """IQN's levels tau ~ U(0, 1), shape (R, K, m), one set per observation."""
-        taus = torch.rand((*obs.shape[:2], m), generator=self.gen if gen is None else gen)
+    def _levels(self, obs: torch.Tensor, m: int, gens: RunGenerators | None = None):
+        """IQN's levels tau ~ U(0, 1), shape (R, K, m), one set per observation, run r's
+        from run r's stream."""
+        taus = (self.gens if gens is None else gens).rand((obs.shape[1], m))
         return taus.to(self.device)
 
-    def quantiles(self, net, obs: torch.Tensor, gen: torch.Generator | None = None
+    def quantiles(self, net, obs: torch.Tensor, gens: RunGenerators | None = None
                   ) -> torch.Tensor:
         """Quantile locations (R, K, A, N) at observations ``obs`` (R, K, ...). For IQN, the
         values at K = ``iqn_k`` sampled levels (their mean estimates the action value)."""
         if self.iqn:
-            return net(self._as_input(obs), self._levels(obs, self.cfg.iqn_k, gen))
+            return net(self._as_input(obs), self._levels(obs, self.cfg.iqn_k, gens))
         return net(self._as_input(obs))
 
     def _rows(self, net: BatchedQuantileMLP, obs: torch.Tensor, actions: torch.Tensor | None,
@@ -278,10 +288,14 @@ class QuantileAgent:
         """The step's randomness and schedule values, one per run (Alg. 1 / Alg. 2)."""
         tt = torch.full((self.n_runs,), float(t), dtype=torch.float64)
         kind = self.algo.criterion
+        if kind in ("dltv", "pdltv"):  # what t counts: cfg.dltv_clock (criteria.dltv_clock)
+            tt = C.dltv_clock(self.cfg.dltv_clock, tt, self.updates, self.cfg.batch_size)
         if kind == "dltv":
             return {"coef": C.dltv_coefficient(tt, self.c)}
         if kind == "pdltv":
-            return {"coef": C.pdltv_coefficient(tt, self.c, self.gen)}
+            # c_t of run i from run i's stream (one normal per run and step)
+            return {"coef": torch.cat([C.pdltv_coefficient(tt[i:i + 1], self.c[i:i + 1], g)
+                                       for i, g in enumerate(self.gens)])}
         if kind == "pqr":
             n = self.cfg.n_quantiles
             delta = C.pqr_delta(tt, self.delta0, self.algo.schedule, self.cfg.pqr_eps)
@@ -297,8 +311,9 @@ class QuantileAgent:
         chunk instead of a handful of small ops per step); the draws are the same i.i.d.
         sequence in law, and reproducible from the seed."""
         if self._dirichlet_pos >= len(self._dirichlet):
-            self._dirichlet = C.sample_dirichlet(self.gen, self.cfg.beta, n,
-                                                 (DIRICHLET_CHUNK, self.n_runs))
+            # (chunk, R, N): run r's column from run r's stream
+            self._dirichlet = self.gens.each(
+                lambda g: C.sample_dirichlet(g, self.cfg.beta, n, (DIRICHLET_CHUNK,)), dim=1)
             self._dirichlet_pos = 0
         x = self._dirichlet[self._dirichlet_pos]
         self._dirichlet_pos += 1
@@ -311,7 +326,7 @@ class QuantileAgent:
             return C.quantile_mean(q)
         if kind in ("dltv", "pdltv"):
             coef = draw["coef"].to(q.device, q.dtype).view(-1, 1, 1)
-            return C.quantile_mean(q) + coef * torch.sqrt(C.left_truncated_variance(q))
+            return C.quantile_mean(q) + coef * C.dltv_spread(q, self.cfg.dltv_sigma)
         xi = draw["xi"].to(q.device, q.dtype).unsqueeze(1)  # (R, 1, N): one xi per run
         return C.perturbed_mean(q, xi)
 
@@ -324,10 +339,9 @@ class QuantileAgent:
     def act(self, obs) -> np.ndarray:
         """Behaviour actions (R,) at step t = self.t + 1."""
         t = self.t + 1
-        r = self.n_runs
         if t <= self.cfg.start_steps:
             self._draw = {}
-            return torch.randint(0, self.n_actions, (r,), generator=self.gen).numpy()
+            return self.gens.randint(self.n_actions).numpy()
         self._draw = self.draw(t)
         q = self.quantiles(self.net, self.to_tensor(obs))
         actions = self.scores(q, self._draw).argmax(dim=-1).squeeze(1).cpu()
@@ -338,19 +352,29 @@ class QuantileAgent:
     @torch.no_grad()
     def act_eval(self, obs, epsilon: float | None = None) -> np.ndarray:
         """Evaluation actions: greedy on the mean with epsilon_eval (Table A.1)."""
-        q = self.quantiles(self.net, self.to_tensor(obs), self.eval_gen)
+        q = self.quantiles(self.net, self.to_tensor(obs), self.eval_gens)
         actions = C.quantile_mean(q).argmax(dim=-1).squeeze(1).cpu()
         eps = self.cfg.eps_eval if epsilon is None else epsilon
-        return self._epsilon_mix(actions, eps, self.eval_gen).numpy()
+        return self._epsilon_mix(actions, eps, self.eval_gens).numpy()
+
+    def reset_eval_streams(self, t: int | None = None) -> None:
+        """Restart every run's evaluation stream at stream (EVAL, t) of its seed (t: the
+        agent step, default the current one).
+
+        An evaluation steps all runs until the slowest has finished its episodes, so a run
+        that finishes early keeps drawing: without the restart, how many draws a run's next
+        evaluation starts after would depend on its batch-mates' episode lengths."""
+        self.eval_gens = RunGenerators(self.seeds, EVAL, self.t if t is None else int(t))
 
     def _epsilon_mix(self, actions: torch.Tensor, eps: float,
-                     gen: torch.Generator | None = None) -> torch.Tensor:
+                     gens: RunGenerators | None = None) -> torch.Tensor:
+        """With probability eps per run, a uniform action instead (one uniform, then one
+        action, from each run's own stream)."""
         if eps <= 0:
             return actions
-        gen = self.gen if gen is None else gen
-        r = actions.shape[0]
-        explore = torch.rand(r, generator=gen) < eps
-        random = torch.randint(0, self.n_actions, (r,), generator=gen)
+        gens = self.gens if gens is None else gens
+        explore = gens.rand() < eps
+        random = gens.randint(self.n_actions)
         return torch.where(explore, random, actions)
 
     # ----------------------------------------------------------------------------- learning
@@ -367,9 +391,20 @@ class QuantileAgent:
         cfg = self.cfg
         if (self.t > cfg.start_steps and self.t > self.learn_from
                 and self.t % cfg.update_interval == 0):
-            self.update()
+            if cfg.lr_decay_steps:
+                self.set_lr(self.t)
+            for _ in range(cfg.gradient_steps):
+                self.update()
         if self.t % cfg.target_update_interval == 0:
             self.sync_target()
+
+    def set_lr(self, t: int) -> None:
+        """Adam's step size at step t under ``lr_decay_steps``: lr (1 - t / lr_decay_steps),
+        floored at 0 -- the zoo's ``lin_<lr>`` schedule, which Stable-Baselines3 applies
+        once before each block of gradient steps (``_update_learning_rate``)."""
+        frac = max(0.0, 1.0 - t / self.cfg.lr_decay_steps)
+        for group in self.opt.param_groups:
+            group["lr"] = self.cfg.lr * frac
 
     def target_quantiles(self, rewards, next_obs, terminated, sort: bool = False):
         """T theta_j = r + gamma (1 - done) theta_j^-(s', a*) (Alg. 1 / 2), shape (R, B, N).
@@ -386,7 +421,7 @@ class QuantileAgent:
 
     def update(self) -> float:
         """One gradient step on every run's own minibatch (Alg. 1 / 2 output line)."""
-        batch = self.replay.sample(self.cfg.batch_size, self.gen)
+        batch = self.replay.sample(self.cfg.batch_size, self.gens)
         fast_tabular = (self._eye is not None and self.device.type == "cpu"
                         and self.cfg.loss_backend in ("auto", "numba"))
         if self.iqn:
@@ -471,7 +506,7 @@ class QuantileAgent:
         (Atari's 1M-transition buffer is tens of GB)."""
         sd = {"net": self.net.state_dict(), "target": self.target_net.state_dict(),
               "opt": self.opt.state_dict(),
-              "gen": self.gen.get_state(), "eval_gen": self.eval_gen.get_state(),
+              "gen": self.gens.get_state(), "eval_gen": self.eval_gens.get_state(),
               "dirichlet": self._dirichlet, "dirichlet_pos": torch.tensor(self._dirichlet_pos),
               "t": torch.tensor(self.t), "updates": torch.tensor(self.updates),
               "learn_from": torch.tensor(self.learn_from)}
@@ -487,8 +522,8 @@ class QuantileAgent:
         self.replay_restored = "replay" in sd
         if self.replay_restored:
             self.replay.load_state_dict(sd["replay"])
-        self.gen.set_state(sd["gen"])
-        self.eval_gen.set_state(sd["eval_gen"])
+        self.gens.set_state(sd["gen"])
+        self.eval_gens.set_state(sd["eval_gen"])
         self._dirichlet = sd["dirichlet"]
         self._dirichlet_pos = int(sd["dirichlet_pos"])
         self.t = int(sd["t"])

@@ -1,7 +1,9 @@
 """The one config dataclass of the DQN-family quantile learner, and the algorithm registry.
 
-Defaults are Table A.1's N-Chain column. Every field has a help text in its metadata; the CLI
-builds its ``train`` options from these fields, so a new field is a new option.
+Defaults are Table A.1's N-Chain column, plus our choices where the text is silent (the
+network: an MLP [256, 256] with PyTorch's default initialisation; see ``hidden``). Every field
+has a help text in its metadata; the CLI builds its ``train`` options from these fields, so a
+new field is a new option.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from distalign.distributional.losses import BACKENDS
+from distalign.distributional.networks import INITS
 from distalign.errors import require
 from distalign.validation import check_config, check_device
 
@@ -47,6 +50,11 @@ TORSOS = ("auto", "mlp", "nature", "minatar")
 
 TARGET_ACTIONS = ("criterion", "greedy")
 
+# Readings of DLTV's bonus c_t sqrt(sigma_+^2) (Sec. 3.1.2) the text leaves open; see
+# criteria.dltv_clock / criteria.dltv_spread and docs/results/nchain-design.md.
+DLTV_CLOCKS = ("steps", "updates", "samples")
+DLTV_SIGMAS = ("std", "var")
+
 
 def _f(default, help: str, **kw):
     return field(default=default, metadata={"help": help, **kw})
@@ -58,7 +66,14 @@ class AgentConfig:
 
     algo: str = _f("qrdqn", "algorithm: " + ", ".join(ALGORITHMS))
     n_quantiles: int = _f(200, "number of quantiles N")
-    hidden: tuple[int, ...] = _f((64, 64), "MLP hidden sizes (not given by the text)")
+    hidden: tuple[int, ...] = _f(
+        (256, 256),
+        "MLP hidden sizes. The text gives none; [256, 256] is our choice: with Adam at Table "
+        "A.1's lr the head's fan-in sets how fast the mean of the quantiles moves, and [64, 64] "
+        "has not learned Q* of the N-Chain after 2*10^4 steps (docs/results/nchain-design.md)")
+    init: str = _f("torch", "network initialisation: torch (nn.Linear's default, U(+-1/sqrt("
+                   "fan_in)) for weights and biases) or dopamine (Dopamine's QR-DQN variance "
+                   "scaling, zero biases); the text is silent")
     batch_size: int = _f(64, "minibatch size")
     lr: float = _f(5e-5, "Adam learning rate")
     adam_eps: float = _f(0.01 / 32, "Adam epsilon (QR-DQN's 0.01/32; the text is silent)")
@@ -67,6 +82,12 @@ class AgentConfig:
     memory_size: int = _f(1_000_000, "replay capacity (allocated as min(capacity, steps))")
     start_steps: int = _f(500, "uniform random actions and no updates for t <= start_steps")
     update_interval: int = _f(1, "agent steps between gradient updates")
+    gradient_steps: int = _f(
+        1, "gradient updates made at each update step (Stable-Baselines3's gradient_steps "
+        "with train_freq = update_interval; the rl-baselines3-zoo controls use 128 and 256)")
+    lr_decay_steps: int = _f(
+        0, "0: constant lr; > 0: lr decays linearly to 0 over this many agent steps, set "
+        "before each update step (the zoo's lin_<lr>, progress 1 - t / n_timesteps)")
     target_update_interval: int = _f(25, "agent steps between target-network copies")
     eps_start: float = _f(1.0, "epsilon-greedy start value (qrdqn only)")
     eps_end: float = _f(0.01, "epsilon-greedy final value (qrdqn only)")
@@ -76,6 +97,14 @@ class AgentConfig:
     delta0: float = _f(500.0, "PQR initial perturbation bound Delta_0")
     pqr_eps: float = _f(1e-3, "PQR schedule exponent epsilon in t^-(1+epsilon)")
     beta: float = _f(0.05, "Dirichlet concentration beta (x ~ Dir(beta 1^N))")
+    dltv_clock: str = _f(
+        "steps",
+        "what t counts in DLTV's c sqrt(log t / t) and p-DLTV's N(0, ln t / t): steps (agent "
+        "steps, the default), updates (gradient updates so far) or samples (updates x "
+        "batch_size, transitions consumed by the learner)")
+    dltv_sigma: str = _f(
+        "std",
+        "DLTV's bonus scale: std (sqrt(sigma_+^2), Sec. 3.1.2) or var (sigma_+^2 itself)")
     target_action: str = _f(
         "criterion",
         "which action enters the Bellman target for dltv/pdltv/pqr: 'criterion' (the "
@@ -106,6 +135,10 @@ class AgentConfig:
         require(self.memory_size >= 1, f"memory_size must be >= 1, got {self.memory_size}")
         require(self.start_steps >= 0, f"start_steps must be >= 0, got {self.start_steps}")
         require(self.update_interval >= 1, "update_interval must be >= 1")
+        require(self.gradient_steps >= 1, f"gradient_steps must be >= 1, got "
+                                          f"{self.gradient_steps}")
+        require(self.lr_decay_steps >= 0, f"lr_decay_steps must be >= 0, got "
+                                          f"{self.lr_decay_steps}")
         require(self.target_update_interval >= 1, "target_update_interval must be >= 1")
         for name in ("eps_start", "eps_end", "eps_eval"):
             v = getattr(self, name)
@@ -115,6 +148,11 @@ class AgentConfig:
         require(self.delta0 >= 0, f"delta0 must be >= 0, got {self.delta0}")
         require(self.pqr_eps > 0, f"pqr_eps must be > 0, got {self.pqr_eps}")
         require(self.beta > 0, f"beta must be > 0, got {self.beta}")
+        require(self.init in INITS, f"init must be one of {INITS}, got {self.init!r}")
+        require(self.dltv_clock in DLTV_CLOCKS,
+                f"dltv_clock must be one of {DLTV_CLOCKS}, got {self.dltv_clock!r}")
+        require(self.dltv_sigma in DLTV_SIGMAS,
+                f"dltv_sigma must be one of {DLTV_SIGMAS}, got {self.dltv_sigma!r}")
         require(self.target_action in TARGET_ACTIONS,
                 f"target_action must be one of {TARGET_ACTIONS}, got {self.target_action!r}")
         require(self.torso in TORSOS, f"torso must be one of {TORSOS}, got {self.torso!r}")
@@ -161,3 +199,33 @@ PRESETS: dict[str, dict] = {
                     lr=1e-4, gamma=0.99, update_interval=1, target_update_interval=1_000,
                     start_steps=5_000, eps_decay_steps=100_000, delta0=5e4),
 }
+
+
+# A run is "well beyond" PQR's Delta_t >= 1 phase when it lasts at least this many times the
+# step t* where Delta_t falls to 1: at 10 t*, Delta_t ~ 0.1 and xi already weights ~85 % of the
+# levels evenly (docs/algorithms/pqr-schedule.md).
+PQR_WELL_BEYOND = 10.0
+
+
+def pqr_schedule_warning(cfg: AgentConfig, steps: int) -> str | None:
+    """One line when a PQR run is too short for its Delta_0, else None (Alg. 1's schedule).
+
+    Delta_t = Delta_0 t^-(1+eps) stays >= 1 until t* ~ Delta_0; until then xi weights ~24 of
+    200 random levels (effectively ~9) and PQR acts close to randomly. A run of fewer than
+    ``PQR_WELL_BEYOND`` t* steps spends much of itself there; Table A.1's Delta_0 (5e4 on
+    LunarLander, 1e6 on Atari) was set for runs of 10^6 and 1.25*10^7 agent steps.
+    """
+    from distalign.distributional.criteria import pqr_unit_step
+
+    algo = cfg.algorithm
+    if algo.criterion != "pqr" or algo.schedule != "power" or cfg.delta0 <= 0:
+        return None
+    t_star = pqr_unit_step(cfg.delta0, cfg.pqr_eps)
+    if steps >= PQR_WELL_BEYOND * t_star:
+        return None
+    share = min(1.0, t_star / max(steps, 1))
+    return (f"PQR's Delta_t = {cfg.delta0:g} t^-(1+{cfg.pqr_eps:g}) stays >= 1 until step "
+            f"{t_star:,.0f} ({share:.0%} of the {steps:,} steps), where xi weights a few random "
+            f"quantile levels and PQR acts close to randomly; train for at least "
+            f"{PQR_WELL_BEYOND * t_star:,.0f} steps or lower --delta0 to about "
+            f"{steps / PQR_WELL_BEYOND:g} (docs/algorithms/pqr-schedule.md)")

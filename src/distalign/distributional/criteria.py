@@ -54,6 +54,28 @@ def pdltv_coefficient(
     return rate * z
 
 
+def dltv_clock(kind: str, steps: torch.Tensor | float, updates: torch.Tensor | int,
+               batch_size: int) -> torch.Tensor:
+    """The t of DLTV's c sqrt(log t / t) and p-DLTV's N(0, ln t / t) under one reading.
+
+    Sec. 3.1.2 writes t without saying what it counts. ``steps`` (our default) is the agent
+    step; ``updates`` the number of gradient updates made so far (t - start_steps with one
+    update per step); ``samples`` the transitions the learner has consumed, updates x
+    batch_size -- a clock 64 times faster on the N-Chain, under which c = 50's bonus falls
+    below the 0.81 gap of (s2, left) vs (s2, right) within 2*10^4 steps (see
+    docs/results/nchain-design.md). Clamped to >= 1 so that log t / t is defined (0 bonus).
+    ``updates`` may be a tensor broadcasting against ``steps``.
+    """
+    require(kind in ("steps", "updates", "samples"), f"unknown DLTV clock {kind!r}")
+    t = torch.as_tensor(steps, dtype=torch.float64)
+    u = torch.as_tensor(updates, dtype=torch.float64)
+    if kind == "updates":
+        t = torch.ones_like(t) * u
+    elif kind == "samples":
+        t = torch.ones_like(t) * u * batch_size
+    return t.clamp_min(1.0)
+
+
 SCHEDULES = ("power", "constant", "sqrt_log")
 
 
@@ -99,6 +121,14 @@ def left_truncated_variance(quantiles: torch.Tensor) -> torch.Tensor:
     median = quantiles[..., m : m + 1]
     upper = quantiles[..., m:]
     return ((median - upper) ** 2).sum(dim=-1) / (2 * n)
+
+
+def dltv_spread(quantiles: torch.Tensor, kind: str = "std") -> torch.Tensor:
+    """The quantity DLTV's bonus multiplies: sqrt(sigma_+^2) (``std``, the criterion of Sec.
+    3.1.2) or sigma_+^2 itself (``var``, a reading without the square root)."""
+    require(kind in ("std", "var"), f"unknown DLTV spread {kind!r}")
+    var = left_truncated_variance(quantiles)
+    return torch.sqrt(var) if kind == "std" else var
 
 
 def perturbed_mean(quantiles: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
@@ -166,6 +196,53 @@ def perturbation_gap_bound(delta: float, n: int, v_max: float) -> float:
     return delta / ((n - 1) * v_max)
 
 
+def pqr_unit_step(delta0: float, eps: float = 1e-3) -> float:
+    """The agent step t* at which Alg. 1's Delta_t = Delta_0 t^-(1+eps) falls to 1.
+
+    t* = Delta_0^(1/(1+eps)) (about Delta_0). Before it, xi = max(1 + Delta_t (N x - 1), 0)
+    clips every level whose Dirichlet weight x_i is below (1 - 1/Delta_t)/N to zero, so the
+    perturbed mean weights a few random quantile levels (:func:`pqr_effective_levels`).
+    """
+    require(delta0 >= 0 and eps > 0, "need delta0 >= 0 and eps > 0")
+    return float(delta0) ** (1.0 / (1.0 + eps)) if delta0 > 0 else 0.0
+
+
+def pqr_effective_levels(delta: float, n: int, beta: float, draws: int,
+                         generator: torch.Generator) -> dict[str, float]:
+    """How many quantile levels PQR's xi (Alg. 1) weights at perturbation bound ``delta``.
+
+    Over ``draws`` samples x ~ Dir(beta 1^N), xi = pqr_perturbation(x, delta): ``nonzero`` is
+    the mean number of levels with xi_i > 0, ``effective`` the mean participation ratio
+    (sum xi)^2 / sum xi^2 = N^2 / sum xi^2 (N when xi = 1, 1 when one level holds all the
+    weight), ``top`` the mean weight share of the heaviest level. A perturbed mean over
+    ``effective`` random levels of a wide return distribution is close to a random score,
+    so while this is small PQR acts close to randomly.
+    """
+    require(delta >= 0, f"delta must be >= 0, got {delta}")
+    require(draws >= 1, f"draws must be >= 1, got {draws}")
+    x = sample_dirichlet(generator, beta, n, (draws,))
+    xi = pqr_perturbation(x, torch.tensor(float(delta), dtype=torch.float64))
+    nonzero = (xi > 0).sum(-1).double()
+    effective = n * n / (xi * xi).sum(-1)
+    top = xi.max(-1).values / n
+    return {"nonzero": float(nonzero.mean()), "effective": float(effective.mean()),
+            "top": float(top.mean())}
+
+
+def pqr_schedule_table(delta0: float, n: int, steps: list[int] | tuple[int, ...],
+                       beta: float = 0.05, eps: float = 1e-3, draws: int = 2000,
+                       seed: int = 0) -> list[dict[str, float]]:
+    """One row per agent step t: Delta_t of Alg. 1 and :func:`pqr_effective_levels` there
+    (``distalign``'s ``benchmarks/pqr_schedule.py`` prints it for Table A.1's columns)."""
+    gen = torch.Generator().manual_seed(int(seed))
+    rows = []
+    for t in steps:
+        delta = float(pqr_delta(torch.tensor(float(t)), delta0, "power", eps))
+        rows.append({"t": int(t), "delta": delta,
+                     **pqr_effective_levels(delta, n, beta, draws, gen)})
+    return rows
+
+
 def greedy_with_ties(scores: torch.Tensor) -> torch.Tensor:
     """argmax over the last axis; ties go to the lowest index (as torch.argmax does)."""
     return scores.argmax(dim=-1)
@@ -173,7 +250,9 @@ def greedy_with_ties(scores: torch.Tensor) -> torch.Tensor:
 
 __all__ = [
     "SCHEDULES",
+    "dltv_clock",
     "dltv_coefficient",
+    "dltv_spread",
     "greedy_with_ties",
     "left_truncated_variance",
     "linear_epsilon",
@@ -182,7 +261,10 @@ __all__ = [
     "perturbation_gap_bound",
     "perturbed_mean",
     "pqr_delta",
+    "pqr_effective_levels",
     "pqr_perturbation",
+    "pqr_schedule_table",
+    "pqr_unit_step",
     "quantile_mean",
     "sample_dirichlet",
 ]

@@ -1,39 +1,15 @@
 """Quantile networks batched over independent runs.
 
-Every parameter carries a leading run axis R, so R independent learners (seeds, reward
-settings, hyperparameter values) train in one set of tensor ops: ``torch.baddbmm`` per layer
-and one Adam over the stacked parameters (Adam is elementwise, so each run's update is the
-update it would get alone, given the same gradient). R = 1 is an ordinary single run. What is
-exact is that runs never mix: changing one run's inputs or weights leaves the others' outputs
-and gradients bit-identical. Equality with a separately built R = 1 network holds only to
-float rounding, since the batched kernels (oneDNN, MKL) may pick another algorithm or thread
-split for another batch shape and CPU.
-
-A network is a *torso* (features of an observation) followed by a *head*:
-
-* torsos (:class:`BatchedTorso`): :class:`BatchedMLPTorso` (flat observations),
-  :class:`BatchedNatureCNN` (Atari frames, Mnih et al. 2015) and :class:`BatchedMinAtarCNN`
-  (MinAtar grids, Young & Tian 2019);
-* heads: :class:`BatchedQuantileNet` (QR-DQN's N fixed quantile locations per action,
-  ``net(x) -> (R, K, A, N)``) and :class:`BatchedIQN` (Dabney et al. 2018's implicit
-  quantile network, ``net(x, taus) -> (R, K, A, M)``).
-
-:class:`BatchedQuantileMLP`, the agent's original network, is MLP torso + linear quantile head
-(:meth:`BatchedQuantileMLP.features` and :meth:`BatchedQuantileMLP.quantile_head`); it keeps
-its own parameter layout (``weights.i``, ``biases.i``) so checkpoints and seeds from before the
-torso/head split load and reproduce unchanged. :func:`build_network` builds any
-torso x head pair; :func:`torso_for` picks the torso an observation shape calls for.
-
-Initialisation. Run r's parameters are drawn from ``torch.Generator().manual_seed(seeds[r])``
-alone, module by module in a fixed order (torso layers from input to output, then the head),
-so run r starts from the same weights whatever else shares its batch, and a torso built on
-its own with seed s holds the same weights as the torso of a full network built with seed s.
-``init="torch"`` (the default) draws what PyTorch's default ``nn.Linear``/``nn.Conv2d`` init
-draws: weights and biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (``kaiming_uniform_(a=sqrt(5))``
-for weights), fan_in = inputs x kernel area. ``init="dopamine"`` is the variance scaling of
-Dopamine's QR-DQN and IQN networks (scale 1/sqrt(3), mode fan_in, uniform: weights
-U(-b, b) with b = sqrt(3 scale / fan_in) = 3^(1/4) / sqrt(fan_in)) with zero biases (the
-DQN, QR-DQN and IQN papers themselves do not state one).
+Every parameter carries a leading run axis R, so R independent learners train in one set of
+tensor ops (``torch.baddbmm`` per layer, one Adam); runs never mix, and equality with a
+separately built R = 1 network holds to float rounding. A network is a torso
+(:class:`BatchedTorso`: MLP, Nature CNN, MinAtar CNN) followed by a head
+(:class:`BatchedQuantileNet`, :class:`BatchedIQN`); :func:`build_network` builds any pair and
+:func:`torso_for` picks the torso for an observation shape. :class:`BatchedQuantileMLP` keeps
+its original parameter layout (``weights.i``, ``biases.i``) so old checkpoints load. Run r is
+initialised from its own seed alone: ``init="torch"`` draws PyTorch's default init,
+``"dopamine"`` Dopamine's variance scaling (weights U(-b, b), b = 3^(1/4) / sqrt(fan_in),
+zero biases). Details: docs/algorithms/distributional.md#networks-and-initialisation.
 """
 
 from __future__ import annotations
@@ -52,7 +28,6 @@ TORSOS = ("mlp", "nature", "minatar")
 HEADS = ("quantile", "iqn")
 # How the R runs of a conv layer are computed (see _BatchedConvTorso). "loop", the default,
 # runs the very op of an R = 1 network per run, and is the fastest on CPU.
-CONV_IMPLS = ("loop", "grouped", "vmap")
 
 
 def _weight_bound(fan_in: int, init: str) -> float:
@@ -133,8 +108,7 @@ class BatchedConv2d(BatchedModule):
     """R independent 2-D convolutions (no padding). ``weight`` is (R, C_out, C_in, k, k), i.e.
     run r's slice is exactly an ``nn.Conv2d`` weight, and ``bias`` is (R, C_out).
 
-    The layer holds the parameters only; :class:`_BatchedConvTorso` applies them (as one
-    grouped convolution, under ``torch.vmap`` or run by run).
+    The layer holds the parameters only; :class:`_BatchedConvTorso` applies them run by run.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int,
@@ -254,21 +228,12 @@ class _BatchedConvTorso(BatchedTorso):
     """Conv stack (each conv + ReLU, no padding) -> flatten (C, H, W order, as
     ``nn.Flatten``) -> fully connected + ReLU, on input (R, K, C, H, W).
 
-    ``conv_impl`` picks how the R runs of a layer are computed. Runs never mix in any of them:
-
-    * ``"loop"`` (default): one ``F.conv2d`` per run and layer, the very op an R = 1 network
-      runs, so run r's outputs and gradients equal those of the network built alone from
-      seeds[r] up to float rounding (the fully connected layers are one batched matmul, whose
-      kernel may differ with R; on some CPUs they differ by ~1e-7 relative). On 2 CPU cores it
-      was also the fastest
-      at K = 32 (Nature, fwd+bwd, R = 3: ~10% faster than the other two; R = 1: a tie);
-    * ``"grouped"``: the input is laid out (K, R*C, H, W) and each layer is one
-      ``F.conv2d(..., groups=R)`` with the weights viewed as (R*C_out, C_in, k, k); group r
-      sees only run r's channels. One kernel per layer (worth trying on a GPU with many
-      runs), but the backend may pick another algorithm than for groups=1: results agree
-      with ``"loop"`` to float rounding (~1e-7 relative), not bit for bit;
-    * ``"vmap"``: ``torch.vmap`` of the per-run stack over the run axis (which PyTorch
-      lowers to a grouped convolution); same caveat.
+    Each run's conv stack is one ``F.conv2d`` per layer, the very op an R = 1 network runs,
+    so run r's outputs and gradients equal those of the network built alone from seeds[r] up
+    to float rounding (the fully connected layer is one batched matmul, whose kernel may
+    differ with R; on some CPUs by ~1e-7 relative). On 2 CPU cores this loop over runs was
+    faster than one grouped convolution (``groups=R``) or ``torch.vmap`` at K = 32 (Nature,
+    fwd+bwd, R = 3: ~10 %), and unlike them it is the R = 1 computation, so only it is kept.
     """
 
     divisor: float | None = None  # the input is divided by this before the first conv
@@ -276,14 +241,12 @@ class _BatchedConvTorso(BatchedTorso):
 
     def __init__(self, obs_shape: Sequence[int], convs: Sequence[tuple[int, int, int]],
                  fc: int, seeds: Sequence[int], device: torch.device | str, init: str,
-                 conv_impl: str, name: str, reset: bool):
+                 name: str, reset: bool):
         super().__init__()
         _check_init(init)
-        require(conv_impl in CONV_IMPLS,
-                f"unknown conv_impl {conv_impl!r}; choose one of {', '.join(CONV_IMPLS)}")
         require(len(obs_shape) == 3,
                 f"the {name} torso needs (C, H, W) observations, got shape {tuple(obs_shape)}")
-        self.n_runs, self.init, self.conv_impl = len(seeds), init, conv_impl
+        self.n_runs, self.init = len(seeds), init
         self.obs_shape = tuple(int(s) for s in obs_shape)
         c, h, w = self.obs_shape
         self.convs = nn.ModuleList()
@@ -321,19 +284,10 @@ class _BatchedConvTorso(BatchedTorso):
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """The conv stack, flattened: psi (R, K, encode_dim) of the IQN."""
         x = self._input(x)
-        r, k = x.shape[:2]
         ws = [conv.weight for conv in self.convs]
         bs = [conv.bias for conv in self.convs]
-        if self.conv_impl == "loop":
-            return torch.stack([self._conv_stack(x[i], [w[i] for w in ws], [b[i] for b in bs])
-                                for i in range(r)])
-        if self.conv_impl == "vmap":
-            return torch.vmap(self._conv_stack)(x, ws, bs)
-        h = x.transpose(0, 1).reshape(k, r * x.shape[2], *x.shape[3:])
-        for conv, w, b in zip(self.convs, ws, bs, strict=True):
-            h = torch.relu(F.conv2d(h, w.reshape(-1, *w.shape[2:]), b.reshape(-1),
-                                    stride=conv.stride, groups=r))
-        return h.reshape(k, r, -1).transpose(0, 1)
+        return torch.stack([self._conv_stack(x[i], [w[i] for w in ws], [b[i] for b in bs])
+                            for i in range(self.n_runs)])
 
     def project(self, h: torch.Tensor) -> torch.Tensor:
         """The fully connected layer + ReLU."""
@@ -355,9 +309,9 @@ class BatchedNatureCNN(_BatchedConvTorso):
 
     def __init__(self, seeds: Sequence[int], device: torch.device | str = "cpu",
                  init: str = "torch", obs_shape: Sequence[int] = (4, 84, 84),
-                 conv_impl: str = "loop", *, reset: bool = True):
+                 *, reset: bool = True):
         super().__init__(obs_shape, [(32, 8, 4), (64, 4, 2), (64, 3, 1)], 512, seeds, device,
-                         init, conv_impl, "nature", reset)
+                         init, "nature", reset)
 
 
 class BatchedMinAtarCNN(_BatchedConvTorso):
@@ -370,12 +324,12 @@ class BatchedMinAtarCNN(_BatchedConvTorso):
 
     def __init__(self, in_channels: int, seeds: Sequence[int],
                  device: torch.device | str = "cpu", init: str = "torch",
-                 obs_shape: Sequence[int] | None = None, conv_impl: str = "loop", *,
+                 obs_shape: Sequence[int] | None = None, *,
                  reset: bool = True):
         shape = (in_channels, 10, 10) if obs_shape is None else tuple(obs_shape)
         require(shape[0] == in_channels,
                 f"obs_shape {shape} disagrees with in_channels={in_channels}")
-        super().__init__(shape, [(16, 3, 1)], 128, seeds, device, init, conv_impl, "minatar",
+        super().__init__(shape, [(16, 3, 1)], 128, seeds, device, init, "minatar",
                          reset)
 
 
@@ -572,7 +526,7 @@ def torso_for(obs_shape: Sequence[int]) -> str:
 def build_network(torso: str, head: str, obs_shape: tuple[int, ...], n_actions: int,
                   n_quantiles: int, hidden: tuple[int, ...], seeds: list[int],
                   device: torch.device | str = "cpu", iqn_embedding: int = 64, *,
-                  init: str = "torch", conv_impl: str = "loop") -> nn.Module:
+                  init: str = "torch") -> nn.Module:
     """Build a batched (R = len(seeds)) torso x head network.
 
     torso: ``"mlp"`` (input (R, K, *obs_shape), flattened to (R, K, D), D = prod(obs_shape);
@@ -584,8 +538,8 @@ def build_network(torso: str, head: str, obs_shape: tuple[int, ...], n_actions: 
     returned module has ``takes_taus`` (False / True) to tell the two calls apart.
 
     ``"mlp"`` + ``"quantile"`` is :class:`BatchedQuantileMLP` itself, so it reproduces the
-    agent's network for the same seeds. ``init`` and ``conv_impl``: see the module docstring
-    and :class:`_BatchedConvTorso`.
+    agent's network for the same seeds. ``init``: see the module docstring; the conv torsos:
+    :class:`_BatchedConvTorso`.
     """
     require(torso in TORSOS, f"unknown torso {torso!r}; choose one of {', '.join(TORSOS)}")
     require(head in HEADS, f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
@@ -607,10 +561,9 @@ def build_network(torso: str, head: str, obs_shape: tuple[int, ...], n_actions: 
     if torso == "mlp":
         body = BatchedMLPTorso(math.prod(shape), hidden, seeds, device, init, reset=False)
     elif torso == "nature":
-        body = BatchedNatureCNN(seeds, device, init, shape, conv_impl, reset=False)
+        body = BatchedNatureCNN(seeds, device, init, shape, reset=False)
     else:
-        body = BatchedMinAtarCNN(shape[0], seeds, device, init, shape, conv_impl,
-                                 reset=False)
+        body = BatchedMinAtarCNN(shape[0], seeds, device, init, shape, reset=False)
     if head == "quantile":
         return BatchedQuantileNet(body, n_actions, n_quantiles, seeds, device, init)
     return BatchedIQN(body, n_actions, seeds, device, init, iqn_embedding)

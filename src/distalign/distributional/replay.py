@@ -1,7 +1,8 @@
 """Uniform replay memory for R synchronous runs, preallocated as tensors.
 
 All runs add one transition per agent step, so they share one write pointer and one size;
-each run samples its own minibatch indices. Discrete observations are stored as int64 state
+each run samples its own minibatch indices (from its own generator, see
+:func:`sample_indices`). Discrete observations are stored as int64 state
 indices (one-hot expansion happens in the learner), byte images (Atari, MinAtar) as uint8,
 others as float32 arrays.
 
@@ -14,10 +15,24 @@ bit for bit on sampling.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 
 from distalign.errors import require
+
+
+def sample_indices(size: int, n_runs: int, batch_size: int,
+                   generator: torch.Generator | Sequence[torch.Generator]) -> torch.Tensor:
+    """Uniform slot indices (R, B) in [0, size). With one generator per run (a sequence, e.g.
+    the agent's :class:`~distalign.streams.RunGenerators`) run r's row is
+    ``randint(0, size, (B,))`` from its own generator, so it does not depend on the other
+    runs; a single generator draws the whole (R, B) block from one stream."""
+    if isinstance(generator, torch.Generator):
+        return torch.randint(0, size, (n_runs, batch_size), generator=generator)
+    require(len(generator) == n_runs, f"need one generator per run: got {len(generator)} "
+            f"for {n_runs} runs")
+    return torch.stack([torch.randint(0, size, (batch_size,), generator=g) for g in generator])
 
 
 class RunReplay:
@@ -60,9 +75,11 @@ class RunReplay:
         self.pos = (p + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, batch_size: int, generator: torch.Generator):
-        """Uniform indices per run: returns tensors shaped (R, B, ...)."""
-        idx = torch.randint(0, self.size, (self.n_runs, batch_size), generator=generator)
+    def sample(self, batch_size: int,
+               generator: torch.Generator | Sequence[torch.Generator]):
+        """Uniform indices per run (:func:`sample_indices`): returns tensors shaped
+        (R, B, ...)."""
+        idx = sample_indices(self.size, self.n_runs, batch_size, generator)
         idx = idx.to(self.actions.device)
 
         def take(x: torch.Tensor) -> torch.Tensor:
@@ -95,7 +112,7 @@ class FrameStackReplay:
 
     Same interface and semantics as ``RunReplay(n_runs, capacity, obs_shape, False, device,
     torch.uint8)`` for ``obs_shape = (S, H, W)`` (stack axis first): ``sample`` draws exactly
-    the same indices from the same generator (``randint(0, size, (R, B))``) and returns the
+    the same indices from the same generator(s) (:func:`sample_indices`) and returns the
     same tensors bit for bit, for *any* sequence of added stacks. Nothing is assumed about
     padding, episodes or autoreset; sharing is found by exact comparison, so a pathological
     sequence only costs memory, never exactness.
@@ -297,11 +314,12 @@ class FrameStackReplay:
         self.frames = new
 
     # ------------------------------------------------------------------------- sample
-    def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
-        """Uniform indices per run, drawn exactly as RunReplay draws them: returns
-        (obs, actions, rewards, next_obs, terminated) shaped (R, B, ...)."""
-        idx = torch.randint(0, self.size, (self.n_runs, batch_size), generator=generator)
-        return self.gather(idx)
+    def sample(self, batch_size: int, generator: torch.Generator | Sequence[torch.Generator]
+               ) -> tuple[torch.Tensor, ...]:
+        """Uniform indices per run, drawn exactly as RunReplay draws them
+        (:func:`sample_indices`): returns (obs, actions, rewards, next_obs, terminated)
+        shaped (R, B, ...)."""
+        return self.gather(sample_indices(self.size, self.n_runs, batch_size, generator))
 
     def gather(self, idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The transitions at slots ``idx`` (R, B), as ``sample`` returns them: one gather

@@ -56,7 +56,9 @@ def trim_heap() -> None:
 
 
 def _reset_seeds(env, seeds: Sequence[int], offset: int):
-    """Per-run seeds for gymnasium's vectorisers; our own vector envs were seeded at creation."""
+    """Per-run seeds for gymnasium's vectorisers (sub-env r from ``seeds[r] + offset``); our
+    own vector envs (N-Chain, MinAtar, Atari) seeded each run from its own seed at
+    creation."""
     if isinstance(env, gym.vector.SyncVectorEnv):
         return [int(s) + offset for s in seeds]
     return None
@@ -64,16 +66,31 @@ def _reset_seeds(env, seeds: Sequence[int], offset: int):
 
 def evaluate(agent: QuantileAgent, env_id: str, seeds: Sequence[int],
              env_kwargs: Sequence[dict] | None, episodes: int) -> np.ndarray:
-    """Mean undiscounted return of ``episodes`` evaluation episodes per run (epsilon_eval).
+    """Mean undiscounted return of ``episodes`` evaluation episodes per run (epsilon_eval);
+    the episodes themselves: :func:`evaluate_episodes`."""
+    returns = evaluate_episodes(agent, env_id, seeds, env_kwargs, episodes)
+    total = np.zeros(len(returns))
+    for k in range(episodes):  # in episode order, as the scores were always summed
+        total += returns[:, k]
+    return total / episodes
+
+
+def evaluate_episodes(agent: QuantileAgent, env_id: str, seeds: Sequence[int],
+                      env_kwargs: Sequence[dict] | None, episodes: int) -> np.ndarray:
+    """Undiscounted returns (R, episodes) of ``episodes`` evaluation episodes per run.
 
     The environments are built in ``eval`` mode: Atari scores are the raw game score, not the
-    clipped rewards the learner sees (Table A.2 reports raw scores)."""
+    clipped rewards the learner sees (Table A.2 reports raw scores). Run r's environment is
+    seeded by ``seeds[r]`` and its epsilon_eval draws restart at its own stream (EVAL, t)
+    (:meth:`QuantileAgent.reset_eval_streams`), so each run's scores depend on its own
+    network and seeds only, not on its batch-mates."""
+    agent.reset_eval_streams()
     env = make_run_envs(env_id, seeds, env_kwargs, mode="eval")
     obs, _ = env.reset(seed=_reset_seeds(env, seeds, 0))
     r = len(seeds)
     done = np.zeros(r, dtype=int)
     ret = np.zeros(r)
-    total = np.zeros(r)
+    returns = np.zeros((r, episodes))
     while (done < episodes).any():
         a = agent.act_eval(obs)
         obs, rew, term, trunc, _ = env.step(a)
@@ -81,11 +98,11 @@ def evaluate(agent: QuantileAgent, env_id: str, seeds: Sequence[int],
         ended = np.logical_or(term, trunc)
         for i in np.flatnonzero(ended):
             if done[i] < episodes:
-                total[i] += ret[i]
+                returns[i, done[i]] = ret[i]
                 done[i] += 1
             ret[i] = 0.0
     env.close()
-    return total / episodes
+    return returns
 
 
 EVAL_SEED_OFFSET = 10_000
@@ -166,6 +183,12 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
           config_hash: str | None = None,
           ) -> tuple[QuantileAgent, TrainLog]:
     """Train R = len(seeds) independent runs for ``steps`` agent steps each.
+
+    Run r depends only on ``configs[r]``, ``seeds[r]`` and ``env_kwargs[r]``: its network,
+    its random streams and its environment all come from its own seed (``docs/seeds.md``),
+    so it is the run ``train([configs[r]], env_id, [seeds[r]], ...)`` would give (the same
+    actions and rewards; parameters equal to float rounding, as batched kernels may round
+    differently).
 
     With ``checkpoint`` set, the agent state and the logs are saved every
     ``checkpoint_interval`` steps and, if the file exists, training resumes from it.

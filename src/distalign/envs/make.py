@@ -3,7 +3,7 @@
 Names and the protocol each one fixes (never a registry default):
 
 - ``nchain`` (or ``distalign/NChain-v0``): the numpy-vectorised N-Chain of Fig. 3.4 with
-  per-run reward settings.
+  per-run reward settings and per-run generators.
 - ``LunarLander-v3`` (alias ``lunarlander``): gymnasium 1.x's name for the dissertation's
   LunarLander-v2 (Fig. 3.8; the v2 id was removed when Box2D's rendering was fixed). We pin
   the discrete lander without wind and the 1,000-step time limit, reported as truncation.
@@ -73,9 +73,9 @@ def check_env_id(env_id: str) -> str:
     if env_id in NCHAIN_NAMES or env_id in LUNAR_NAMES:
         return env_id
     if env_id.startswith("minatar:"):
-        from distalign.envs.minatar import _check_game
+        from distalign.envs.minatar import check_game
 
-        _check_game(env_id.split(":", 1)[1])
+        check_game(env_id.split(":", 1)[1])
         return env_id
     if env_id.startswith("atari:"):
         parts = env_id.split(":")
@@ -100,7 +100,10 @@ def check_env_id(env_id: str) -> str:
 
 def make_run_envs(env_id: str, seeds: Sequence[int], env_kwargs: Sequence[dict] | None = None,
                   mode: str = "train") -> gym.vector.VectorEnv:
-    """R sub-environments, sub-env r configured by ``env_kwargs[r]`` and seeded by ``seeds[r]``."""
+    """R sub-environments, sub-env r configured by ``env_kwargs[r]`` and seeded by ``seeds[r]``
+    alone (its random stream never depends on the other sub-envs: ``docs/seeds.md``).
+    N-Chain, MinAtar and Atari apply the seeds at creation / first reset; gymnasium's
+    ``SyncVectorEnv`` takes them at ``reset(seed=seeds)``, which the trainer passes."""
     require(mode in MODES, f"mode must be one of {MODES}, got {mode!r}")
     check_env_id(env_id)
     n = len(seeds)
@@ -115,7 +118,7 @@ def make_run_envs(env_id: str, seeds: Sequence[int], env_kwargs: Sequence[dict] 
             specs = [NChainSpec(**kw) for kw in kwargs]
         except TypeError as e:
             raise UserError(f"bad N-Chain option: {e}") from None
-        return NChainVectorEnv(specs, seed=int(seeds[0]))
+        return NChainVectorEnv(specs, seed=[int(s) for s in seeds])  # chain r: seeds[r]
     if env_id.startswith("minatar:"):
         from distalign.envs.minatar import make_minatar_vector
 

@@ -155,7 +155,7 @@ class NChainSpec:
 
 
 def _draw_end_rewards(
-    rng: np.random.Generator,
+    rngs: Sequence[np.random.Generator],
     states: np.ndarray,
     left_mean: np.ndarray,
     mode_a: np.ndarray,
@@ -165,15 +165,15 @@ def _draw_end_rewards(
     """Rewards for agents acting in an end state (Fig. 3.4): s0 -> N(left, std^2),
     s4 -> 1/2 N(a, std^2) + 1/2 N(b, std^2).
 
-    All arguments are aligned 1-d arrays over the agents that act in an end state, in index
-    order. Exactly one uniform (the mixture component, used only in s4) and one standard
-    normal are drawn per agent, in that order, so the single environment (k = 1) and the
-    vector environment consume the generator identically: a 1-chain vector env reproduces
-    the single env's rewards draw for draw under the same seed.
+    All arguments are aligned 1-d sequences over the agents that act in an end state, in
+    index order; ``rngs[i]`` is agent i's own generator. Exactly one uniform (the mixture
+    component, used only in s4) and then one standard normal are drawn from each agent's
+    generator, so the single environment (k = 1) and every chain of the vector environment
+    consume a generator identically: chain r of a vector env reproduces the single env
+    seeded with the same seed draw for draw, whatever the other chains do.
     """
-    k = states.shape[0]
-    u = rng.random(k)
-    z = rng.standard_normal(k)
+    u = np.array([g.random() for g in rngs])
+    z = np.array([g.standard_normal() for g in rngs])
     right = np.where(u < 0.5, mode_a, mode_b)
     mean = np.where(states == 0, left_mean, right)
     return mean + std * z
@@ -250,7 +250,7 @@ class NChainEnv(gymnasium.Env[int, int]):
             spec = self.chain_spec
             reward = float(
                 _draw_end_rewards(
-                    self.np_random,
+                    [self.np_random],
                     np.array([s]),
                     np.array([spec.left_mean]),
                     np.array([spec.right_modes[0]]),
@@ -293,9 +293,13 @@ def register_envs() -> None:
 class NChainVectorEnv(VectorEnv):
     """R independent N-Chains stepped together in numpy, with same-step autoreset.
 
-    Each chain has its own :class:`NChainSpec` (so one batch can sweep Table 3.1). All chains
-    share one ``np.random.Generator`` (seeded from ``seed``); rewards are drawn exactly as
-    :class:`NChainEnv` draws them (same helper, same order of draws).
+    Each chain has its own :class:`NChainSpec` (so one batch can sweep Table 3.1) and its own
+    ``np.random.Generator``: chain r is seeded with ``seed[r]`` (a sequence, one seed per
+    chain) or ``seed + r`` (an int, gymnasium's vector convention), exactly as
+    :meth:`NChainEnv.reset` seeds its generator, and rewards are drawn as :class:`NChainEnv`
+    draws them (same helper, same order of draws). So chain r's rewards depend on its own seed
+    and actions only: it reproduces ``NChainEnv`` reset with ``seed[r]`` draw for draw,
+    whichever chains share its batch.
 
     Autoreset follows gymnasium 1.x's ``AutoresetMode.SAME_STEP``: when a chain terminates or
     truncates, the returned ``obs`` is already its reset observation (s2), the reward and flags
@@ -308,7 +312,8 @@ class NChainVectorEnv(VectorEnv):
     ``infos["_final_info"]``, as ``SyncVectorEnv`` would report.
     """
 
-    def __init__(self, specs: Sequence[NChainSpec], seed: int | None = None) -> None:
+    def __init__(self, specs: Sequence[NChainSpec],
+                 seed: int | Sequence[int] | None = None) -> None:
         require(
             isinstance(specs, Sequence) and len(specs) >= 1,
             "specs must be a non-empty sequence of NChainSpec",
@@ -317,12 +322,9 @@ class NChainVectorEnv(VectorEnv):
             all(isinstance(s, NChainSpec) for s in specs),
             "every entry of specs must be an NChainSpec",
         )
-        require(
-            seed is None or (isinstance(seed, int | np.integer) and not isinstance(seed, bool)),
-            f"seed must be an integer or None, got {seed!r}",
-        )
         self.specs: tuple[NChainSpec, ...] = tuple(specs)
         self.num_envs = len(self.specs)
+        seeds = self._chain_seeds(seed)
         self.metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
         self.single_observation_space = spaces.Discrete(N_STATES)
         self.single_action_space = spaces.Discrete(N_ACTIONS)
@@ -333,9 +335,7 @@ class NChainVectorEnv(VectorEnv):
         self._mode_b = np.array([s.right_modes[1] for s in self.specs], dtype=np.float64)
         self._std = np.array([s.reward_std for s in self.specs], dtype=np.float64)
         self._max_steps = np.array([s.max_steps for s in self.specs], dtype=np.int64)
-        self._np_random, self._np_random_seed = seeding.np_random(
-            None if seed is None else int(seed)
-        )
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
         self.states = np.full(self.num_envs, START_STATE, dtype=np.int64)
         self.steps = np.zeros(self.num_envs, dtype=np.int64)
 
@@ -349,15 +349,31 @@ class NChainVectorEnv(VectorEnv):
         )
         return cls([spec] * num_envs, seed=seed)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """All chains to s2; ``seed`` (an int) re-seeds the shared generator."""
+    def _chain_seeds(self, seed: int | Sequence[int] | None) -> list[int | None]:
+        """One seed per chain: ``seed + r`` for an int, the entries of a sequence, or None
+        (fresh OS entropy) for every chain."""
+        def is_int(x: Any) -> bool:
+            return isinstance(x, int | np.integer) and not isinstance(x, bool)
+
+        if seed is None:
+            return [None] * self.num_envs
+        if is_int(seed):
+            return [int(seed) + r for r in range(self.num_envs)]
         require(
-            seed is None or (isinstance(seed, int | np.integer) and not isinstance(seed, bool)),
-            f"seed must be an integer or None, got {seed!r}",
+            isinstance(seed, Sequence | np.ndarray) and not isinstance(seed, str)
+            and len(seed) == self.num_envs and all(is_int(x) for x in seed),
+            f"seed must be an integer, {self.num_envs} integers (one per chain) or None, "
+            f"got {seed!r}",
         )
-        super().reset(seed=None if seed is None else int(seed))
+        return [int(x) for x in seed]
+
+    def reset(
+        self, *, seed: int | Sequence[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """All chains to s2; ``seed`` re-seeds every chain's generator (chain r with
+        ``seed[r]``, or ``seed + r`` for an int), None keeps their streams going."""
+        if seed is not None:
+            self._rngs = [seeding.np_random(s)[0] for s in self._chain_seeds(seed)]
         self.states[:] = START_STATE
         self.steps[:] = 0
         return self.states.copy(), {}
@@ -383,7 +399,7 @@ class NChainVectorEnv(VectorEnv):
         idx = np.flatnonzero(terminated)
         if idx.size:
             rewards[idx] = _draw_end_rewards(
-                self._np_random, s[idx], self._left[idx], self._mode_a[idx],
+                [self._rngs[i] for i in idx], s[idx], self._left[idx], self._mode_a[idx],
                 self._mode_b[idx], self._std[idx],
             )
         moved = NEXT_STATE[s, actions]
@@ -406,13 +422,15 @@ class NChainVectorEnv(VectorEnv):
 
     def get_state(self) -> dict[str, Any]:
         """Everything the next step depends on: each chain's state and step within its
-        episode, and the shared generator's state (PCG64: 128-bit ints).
+        episode, and each chain's generator state (PCG64: 128-bit ints), under ``rng`` as
+        ``{"bit_generator": "PCG64", "chains": [one state per chain]}``.
 
         With :meth:`set_state` this lets a checkpointed run continue its episodes in progress
         and draw the same rewards as a run that was never interrupted. Plain Python values
         (lists, dicts, ints, str), so a checkpoint stores them without pickling any class."""
         return {"states": [int(x) for x in self.states], "steps": [int(x) for x in self.steps],
-                "rng": _plain(self._np_random.bit_generator.state)}
+                "rng": {"bit_generator": type(self._rngs[0].bit_generator).__name__,
+                        "chains": [_plain(g.bit_generator.state) for g in self._rngs]}}
 
     def set_state(self, state: Any) -> None:
         """Restore what :meth:`get_state` returned; anything that could not have come from
@@ -430,15 +448,24 @@ class NChainVectorEnv(VectorEnv):
         require(bool(np.all((steps >= 0) & (steps < self._max_steps))),
                 f"N-Chain step counters must lie in [0, max_steps), got {steps.tolist()}")
         rng = state["rng"]
-        bit_gen = self._np_random.bit_generator
-        require(isinstance(rng, dict) and rng.get("bit_generator") == type(bit_gen).__name__,
-                f"the N-Chain generator state must be a {type(bit_gen).__name__} state")
-        saved = bit_gen.state
-        try:
-            bit_gen.state = rng
-        except (TypeError, ValueError, KeyError, OverflowError) as e:
-            bit_gen.state = saved
-            raise UserError(f"bad N-Chain generator state: {e}") from None
+        kind = type(self._rngs[0].bit_generator).__name__
+        require(isinstance(rng, dict) and rng.get("bit_generator") == kind,
+                f"the N-Chain generator state must be a {kind} state")
+        extra = sorted(set(rng) - {"bit_generator", "chains"})
+        require(not extra, f"bad N-Chain generator state: unexpected entries {extra}")
+        chains = rng.get("chains")
+        require(isinstance(chains, list) and len(chains) == self.num_envs,
+                f"bad N-Chain generator state: it needs one state per chain "
+                f"({self.num_envs}), got {type(chains).__name__}")
+        fresh = [np.random.Generator(type(g.bit_generator)()) for g in self._rngs]
+        for g, st in zip(fresh, chains, strict=True):
+            try:  # into fresh generators: a refused state leaves this env unchanged
+                require(isinstance(st, dict) and st.get("bit_generator") == kind,
+                        f"every chain's state must be a {kind} state")
+                g.bit_generator.state = st
+            except (TypeError, ValueError, KeyError, OverflowError) as e:
+                raise UserError(f"bad N-Chain generator state: {e}") from None
+        self._rngs = fresh
         self.states = states.astype(np.int64)
         self.steps = steps.astype(np.int64)
 

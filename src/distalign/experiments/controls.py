@@ -1,0 +1,313 @@
+"""Positive controls: ``reproduce controls``, our QR-DQN against a published result.
+
+Before a baseline's number is compared with anything, it has to reach a published result
+under the published protocol. The reference is rl-baselines3-zoo (DLR-RM/rl-baselines3-zoo):
+``benchmark.md``, rows ``qrdqn | CartPole-v1 | 500.000 | 0.000 | 50k | 150000 | 300`` and
+``qrdqn | LunarLander-v2 | 70.236 | 225.491 | 100k | 149957 | 522`` (one trained agent each,
+evaluated with the deterministic policy for ~150k steps; mean and std over the evaluation
+episodes), trained with ``hyperparams/qrdqn.yml`` (sb3-contrib's QR-DQN).
+
+The zoo's settings map onto :class:`~distalign.distributional.config.AgentConfig` as follows
+(Stable-Baselines3's ``OffPolicyAlgorithm.learn`` / ``collect_rollouts`` and sb3-contrib's
+``QRDQN._on_step`` / ``train``):
+
+- ``train_freq`` n, ``gradient_steps`` g: after every n env steps, once ``num_timesteps >
+  learning_starts``, g gradient steps (``-1``: g = n) -> ``update_interval`` n,
+  ``gradient_steps`` g. The first block comes at the first multiple of n above
+  ``learning_starts``, as ours (``t > start_steps and t % update_interval == 0``).
+- ``learning_starts``: uniform random actions before it -> ``start_steps``.
+- ``target_update_interval`` k: a hard copy (tau = 1) when ``num_timesteps % k == 0``, checked
+  after every env step. The network only changes in the blocks, so with k < n every block
+  bootstraps from the network after the previous block; our copy at ``t % k == 0`` after the
+  step's updates gives the same targets.
+- ``exploration_fraction`` f, ``exploration_final_eps``: epsilon linear from 1.0 over the
+  first f * n_timesteps steps, counted from step 0 -> ``eps_decay_steps`` = f * steps.
+- ``learning_rate: lin_x``: x * progress_remaining, set before each block ->
+  ``lr_decay_steps`` = steps.
+- Adam with eps = 0.01 / batch_size (sb3-contrib's QRDQN default), PyTorch's default
+  initialisation, ReLU MLP ``net_arch``; quantile Huber loss with kappa = 1, summed over the
+  predicted quantiles and averaged over targets and batch (ours: Sec. 3.1.2's convention, the
+  same).
+- evaluation: the deterministic policy -> ``eps_eval`` = 0.
+
+LunarLander-v3 is gymnasium 1.x's name for the zoo's LunarLander-v2 (the same task; the v2 id
+was removed with a Box2D fix; ``distalign.envs.make``). Evaluation episodes are counted rather
+than the zoo's ~150k steps (``final_episodes`` per seed; the zoo's came to 522 and 300).
+
+A control *passes* only at the reference's budget and when the mean over seeds lies within
+the reference's spread (mean +- std over its evaluation episodes); results.json and table.md
+say so per environment. The study writes results.json after every finished seed, so a run
+that stops early still reports the seeds it finished; rerunning the command resumes it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from distalign.experiments.common import Job, check_preset, load_part, run_jobs
+from distalign.io import save_figure, write_config, write_csv, write_json, write_text
+
+BENCHMARK = ("DLR-RM/rl-baselines3-zoo, benchmark.md (python -m rl_zoo3.benchmark; one trained "
+             "agent, deterministic policy)")
+HYPERPARAMS = "DLR-RM/rl-baselines3-zoo, hyperparams/qrdqn.yml"
+
+# The zoo's QR-DQN rows: its hyperparameters (qrdqn.yml) and its benchmark.md numbers.
+ZOO: dict[str, dict] = {
+    "CartPole-v1": {
+        "zoo_env": "CartPole-v1",
+        "n_timesteps": 50_000,
+        "hyperparams": dict(learning_rate=2.3e-3, lr_schedule="constant", batch_size=64,
+                            buffer_size=100_000, learning_starts=1_000, gamma=0.99,
+                            target_update_interval=10, train_freq=256, gradient_steps=128,
+                            exploration_fraction=0.16, exploration_final_eps=0.04,
+                            net_arch=[256, 256], n_quantiles=10),
+        "reference": {"mean_reward": 500.0, "std_reward": 0.0, "n_timesteps": 50_000,
+                      "eval_timesteps": 150_000, "eval_episodes": 300},
+    },
+    "LunarLander-v3": {
+        "zoo_env": "LunarLander-v2",
+        "n_timesteps": 100_000,
+        "hyperparams": dict(learning_rate=1.5e-3, lr_schedule="linear", batch_size=128,
+                            buffer_size=100_000, learning_starts=10_000, gamma=0.995,
+                            target_update_interval=1, train_freq=256, gradient_steps=-1,
+                            exploration_fraction=0.24, exploration_final_eps=0.18,
+                            net_arch=[256, 256], n_quantiles=170),
+        "reference": {"mean_reward": 70.236, "std_reward": 225.491, "n_timesteps": 100_000,
+                      "eval_timesteps": 149_957, "eval_episodes": 522},
+    },
+}
+
+ENVS = tuple(ZOO)
+
+# smoke: seconds, tiny learners (a pipeline check); quick: CartPole at the zoo budget, 3
+# seeds, and one LunarLander seed; paper: the zoo budget, 3 seeds of each.
+PRESETS = {
+    "smoke": {"envs": list(ENVS), "seeds": 1, "steps": {e: 400 for e in ENVS},
+              "eval_every": 200, "eval_episodes": 1, "final_episodes": 2,
+              "agent": {"hidden": [16], "n_quantiles": 8, "start_steps": 100,
+                        "update_interval": 50, "gradient_steps": 4, "memory_size": 1_000}},
+    "quick": {"envs": list(ENVS), "seeds": {"CartPole-v1": 3, "LunarLander-v3": 1},
+              "steps": {}, "eval_every": {"CartPole-v1": 5_000, "LunarLander-v3": 10_000},
+              "eval_episodes": 5, "final_episodes": 20, "agent": {}},
+    "paper": {"envs": list(ENVS), "seeds": 3, "steps": {},
+              "eval_every": {"CartPole-v1": 5_000, "LunarLander-v3": 10_000},
+              "eval_episodes": 5, "final_episodes": 100, "agent": {}},
+}
+
+CHECKPOINT_EVERY = 25_000
+
+
+def zoo_config(env_id: str, steps: int | None = None, **overrides) -> dict:
+    """AgentConfig fields of the zoo's QR-DQN for ``env_id`` trained ``steps`` agent steps
+    (default: the zoo's n_timesteps); schedules given as fractions of training scale with it.
+
+    Every field the learner reads is set here, so the control does not move when
+    AgentConfig's defaults (Table A.1's N-Chain column) do."""
+    z = ZOO[env_id]
+    h = z["hyperparams"]
+    steps = int(steps or z["n_timesteps"])
+    g = h["train_freq"] if h["gradient_steps"] < 0 else h["gradient_steps"]
+    values = dict(algo="qrdqn", n_quantiles=h["n_quantiles"], hidden=tuple(h["net_arch"]),
+                  init="torch", torso="mlp", batch_size=h["batch_size"],
+                  lr=h["learning_rate"], adam_eps=0.01 / h["batch_size"], gamma=h["gamma"],
+                  kappa=1.0, memory_size=h["buffer_size"], start_steps=h["learning_starts"],
+                  update_interval=h["train_freq"], gradient_steps=g,
+                  target_update_interval=h["target_update_interval"], eps_start=1.0,
+                  eps_end=h["exploration_final_eps"],
+                  eps_decay_steps=max(1, round(h["exploration_fraction"] * steps)),
+                  eps_eval=0.0,
+                  lr_decay_steps=steps if h["lr_schedule"] == "linear" else 0)
+    values.update(overrides)
+    if "hidden" in values:
+        values["hidden"] = tuple(values["hidden"])
+    return values
+
+
+def control_run(env_id: str, agent: dict, seed: int, steps: int, eval_every: int,
+                eval_episodes: int, final_episodes: int, checkpoint: str,
+                checkpoint_every: int) -> dict[str, np.ndarray]:
+    """One seed of one control: train (resumable from ``checkpoint``), then the zoo's final
+    evaluation, ``final_episodes`` deterministic episodes, each return kept."""
+    from distalign.distributional.config import AgentConfig
+    from distalign.distributional.trainer import eval_seed, evaluate_episodes, train
+    from distalign.integrity import CorruptFile, warn
+
+    cfg = AgentConfig(**{**agent, "hidden": tuple(agent["hidden"])})
+
+    def run():
+        return train([cfg], env_id, [seed], steps, eval_interval=eval_every,
+                     eval_episodes=eval_episodes, progress=False, checkpoint=Path(checkpoint),
+                     checkpoint_interval=checkpoint_every)
+
+    try:
+        learner, log = run()
+    except CorruptFile as e:  # a cache of progress, not the user's file: recompute
+        warn(f"restarting {env_id} seed {seed} from step 0: {e}")
+        Path(checkpoint).unlink(missing_ok=True)
+        learner, log = run()
+    # greedy (eps_eval = 0): the evaluation draws no random numbers, only the environment's
+    final = evaluate_episodes(learner, env_id, [eval_seed(seed)], None, final_episodes)[0]
+    Path(checkpoint).unlink(missing_ok=True)
+    ends = np.array(log.episodes[0], dtype=np.float64).reshape(-1, 2)
+    return {"eval_steps": np.array([s for s, _ in log.evals], dtype=np.int64),
+            "eval_returns": np.array([v[0] for _, v in log.evals], dtype=np.float64),
+            "final_returns": final, "train_episode_ends": ends[:, 0],
+            "train_returns": ends[:, 1], "seconds": np.array(log.seconds)}
+
+
+def _per_env(p: dict, key: str, env_id: str):
+    v = p[key]
+    return v.get(env_id) if isinstance(v, dict) else v
+
+
+def _jobs(p: dict, out: Path) -> list[tuple[str, int, Job]]:
+    jobs = []
+    for env_id in p["envs"]:
+        steps = int(_per_env(p, "steps", env_id) or ZOO[env_id]["n_timesteps"])
+        agent = zoo_config(env_id, steps, **p["agent"])
+        agent["hidden"] = list(agent["hidden"])
+        for seed in range(int(_per_env(p, "seeds", env_id))):
+            key = f"{env_id}__seed{seed}"
+            jobs.append((env_id, seed, Job(key, control_run, dict(
+                env_id=env_id, agent=agent, seed=seed, steps=steps,
+                eval_every=int(_per_env(p, "eval_every", env_id)),
+                eval_episodes=int(p["eval_episodes"]),
+                final_episodes=int(p["final_episodes"]),
+                checkpoint=str(out / "checkpoints" / f"{key}.pt"),
+                checkpoint_every=min(CHECKPOINT_EVERY, steps)))))
+    return jobs
+
+
+def run_controls(preset: str, out: Path, quiet: bool = False, workers: int | None = None,
+                 overrides: dict | None = None) -> dict:
+    """Train and evaluate every (environment, seed) of the preset, one job each, in order;
+    results.json, table.md, metrics.csv and the curves are rewritten after each job.
+
+    ``workers`` is accepted for the CLI's sake: the jobs run one after another, so that each
+    finished seed is reported before the next starts."""
+    p = check_preset(preset, PRESETS)
+    p.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    out = Path(out)
+    jobs = _jobs(p, out)
+    write_config(out, {"study": "controls", "preset": preset, **p,
+                       "reference": BENCHMARK, "hyperparams": HYPERPARAMS})
+    results: dict = {}
+    for i in range(len(jobs) + 1):
+        if i:
+            run_jobs([jobs[i - 1][2]], out, 1, not quiet, f"controls {jobs[i - 1][2].key}")
+        done = {}
+        for env_id, seed, job in jobs:
+            data = load_part(out / "parts" / f"{job.key}.npz", job.digest())
+            if data is not None:
+                done[(env_id, seed)] = (job, data)
+        results = _summarise(preset, p, jobs, done)
+        _write(results, out)
+        if len(done) == len(jobs):
+            break
+    return results
+
+
+def passes(measured_mean: float, steps: int, reference: dict) -> bool:
+    """The control's criterion: the reference's budget, and the mean over seeds within the
+    reference's mean +- std (its spread over evaluation episodes)."""
+    return (steps == reference["n_timesteps"]
+            and abs(measured_mean - reference["mean_reward"]) <= reference["std_reward"])
+
+
+def _summarise(preset: str, p: dict, jobs: list, done: dict) -> dict:
+    results: dict = {"study": "controls", "preset": preset, "reference": BENCHMARK,
+                     "hyperparams": HYPERPARAMS,
+                     "statistics": "per seed: mean +- std over its final deterministic "
+                                   "evaluation episodes (the zoo's statistic); over seeds: "
+                                   "mean +- std of the per-seed means",
+                     "eval_epsilon": 0.0, "complete": len(done) == len(jobs),
+                     "pending": [j.key for e, s, j in jobs if (e, s) not in done], "envs": {}}
+    for env_id in p["envs"]:
+        env_jobs = [(s, j) for e, s, j in jobs if e == env_id]
+        steps = int(env_jobs[0][1].kwargs["steps"])
+        ref = {**ZOO[env_id]["reference"], "env": ZOO[env_id]["zoo_env"], "algo": "qrdqn",
+               "source": BENCHMARK}
+        seeds = {}
+        for s, _ in env_jobs:
+            if (env_id, s) not in done:
+                continue
+            d = done[(env_id, s)][1]
+            fin = d["final_returns"]
+            seeds[str(s)] = {"final_mean": float(fin.mean()), "final_std": float(fin.std()),
+                             "final_episodes": int(fin.size),
+                             "eval_steps": d["eval_steps"].tolist(),
+                             "eval_returns": d["eval_returns"].tolist(),
+                             "train_episodes": int(d["train_returns"].size),
+                             "seconds": float(d["seconds"])}
+        cell = {"env": env_id, "steps": steps, "seeds_planned": len(env_jobs),
+                "seeds_done": len(seeds), "reference": ref,
+                "agent": env_jobs[0][1].kwargs["agent"], "per_seed": seeds}
+        if seeds:
+            means = np.array([v["final_mean"] for v in seeds.values()])
+            cell.update(mean=float(means.mean()), std_over_seeds=float(means.std()),
+                        passes=passes(float(means.mean()), steps, ref)
+                        and len(seeds) == len(env_jobs))
+        results["envs"][env_id] = cell
+    results["table_md"] = _table(results)
+    return results
+
+
+def _table(results: dict) -> str:
+    lines = [f"# Positive controls: QR-DQN against rl-baselines3-zoo (preset "
+             f"{results['preset']})", "",
+             "final deterministic evaluation; per seed mean ± std over its episodes, and the "
+             "mean ± std over seeds of those means", "",
+             "| environment | steps | seeds | per seed | over seeds | zoo (qrdqn, one agent) | "
+             "passes |", "|---|---|---|---|---|---|---|"]
+    for env_id, c in results["envs"].items():
+        ref = c["reference"]
+        per = "; ".join(f"{v['final_mean']:.1f} ± {v['final_std']:.1f}"
+                        for v in c["per_seed"].values()) or "-"
+        over = f"{c['mean']:.1f} ± {c['std_over_seeds']:.1f}" if c["per_seed"] else "-"
+        verdict = ("-" if not c["per_seed"] else "yes" if c["passes"] else
+                   "no" if c["seeds_done"] == c["seeds_planned"] else "pending")
+        lines.append(f"| {env_id} | {c['steps']:,} | {c['seeds_done']}/{c['seeds_planned']} | "
+                     f"{per} | {over} | {ref['mean_reward']:.3f} ± {ref['std_reward']:.3f} "
+                     f"({ref['env']}, {ref['n_timesteps']:,} steps, {ref['eval_episodes']} "
+                     f"episodes) | {verdict} |")
+    lines += ["", f"reference: {BENCHMARK}; hyperparameters: {HYPERPARAMS}"]
+    if results["pending"]:
+        lines.append(f"not finished yet: {', '.join(results['pending'])} (rerun the command "
+                     "to resume)")
+    return "\n".join(lines) + "\n"
+
+
+def _write(results: dict, out: Path) -> None:
+    rows = [{"env": env_id, "seed": int(s), "step": st, "eval_return": v}
+            for env_id, c in results["envs"].items() for s, d in c["per_seed"].items()
+            for st, v in zip(d["eval_steps"], d["eval_returns"], strict=True)]
+    write_csv(out / "metrics.csv", rows, ["env", "seed", "step", "eval_return"])
+    write_text(out / "table.md", results["table_md"])
+    _curves(results, out)
+    write_json(out / "results.json", results)
+
+
+def _curves(results: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = list(results["envs"])
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.2), squeeze=False)
+    for ax, env_id in zip(axes[0], envs, strict=True):
+        c = results["envs"][env_id]
+        for s, d in c["per_seed"].items():
+            ax.plot(d["eval_steps"], d["eval_returns"], alpha=0.8, label=f"seed {s}")
+        ref = c["reference"]
+        ax.axhline(ref["mean_reward"], color="k", ls="--", lw=1,
+                   label=f"zoo {ref['mean_reward']:.0f} ± {ref['std_reward']:.0f}")
+        ax.axhspan(ref["mean_reward"] - ref["std_reward"],
+                   ref["mean_reward"] + ref["std_reward"], color="k", alpha=0.07)
+        ax.set_title(f"QR-DQN, {env_id}", fontsize=9)
+        ax.set_xlabel("agent steps")
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("deterministic evaluation return")
+    save_figure(fig, out / "controls_curves.png")

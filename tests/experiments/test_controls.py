@@ -1,0 +1,88 @@
+"""Positive controls (``reproduce controls``): the zoo's settings, the two knobs they need
+(gradient steps per update, linear lr decay), the study's outputs, and that QR-DQN learns
+CartPole under the zoo's settings at a reduced budget."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from distalign.distributional.config import AgentConfig
+from distalign.distributional.trainer import evaluate_episodes, train
+from distalign.errors import UserError
+from distalign.experiments.controls import ZOO, passes, run_controls, zoo_config
+
+
+def test_zoo_settings_map_onto_the_config():
+    for env_id, z in ZOO.items():
+        h = z["hyperparams"]
+        cfg = AgentConfig(**zoo_config(env_id))
+        steps = z["n_timesteps"]
+        assert cfg.update_interval == h["train_freq"]
+        # gradient_steps -1: as many gradient steps as env steps collected
+        assert cfg.gradient_steps == (h["train_freq"] if h["gradient_steps"] < 0
+                                      else h["gradient_steps"])
+        assert cfg.eps_decay_steps == round(h["exploration_fraction"] * steps)
+        assert cfg.lr_decay_steps == (steps if h["lr_schedule"] == "linear" else 0)
+        assert cfg.adam_eps == pytest.approx(0.01 / h["batch_size"])
+        assert cfg.eps_eval == 0.0 and cfg.start_steps == h["learning_starts"]
+    # a shorter run scales the fractions of training with it
+    assert AgentConfig(**zoo_config("LunarLander-v3", 1000)).eps_decay_steps == 240
+
+
+def test_gradient_steps_and_linear_lr_decay():
+    cfg = AgentConfig(algo="qrdqn", n_quantiles=4, hidden=(8,), batch_size=4, start_steps=20,
+                      update_interval=10, gradient_steps=3, lr=1e-3, lr_decay_steps=80,
+                      target_update_interval=5)
+    agent, _ = train([cfg], "CartPole-v1", [0], 50, progress=False)
+    blocks = sum(1 for t in range(21, 51) if t % 10 == 0)
+    assert agent.updates == 3 * blocks
+    # set before the last block, at t = 50
+    assert agent.opt.param_groups[0]["lr"] == pytest.approx(1e-3 * (1 - 50 / 80))
+    const = AgentConfig(**{**cfg.to_dict(), "lr_decay_steps": 0})
+    agent, _ = train([const], "CartPole-v1", [0], 50, progress=False)
+    assert agent.opt.param_groups[0]["lr"] == 1e-3
+
+
+@pytest.mark.parametrize("field, value", [("gradient_steps", 0), ("lr_decay_steps", -1)])
+def test_knobs_refuse_bad_values(field, value):
+    with pytest.raises(UserError, match=field):
+        AgentConfig(**{field: value})
+
+
+def test_pass_needs_the_reference_budget_and_spread():
+    ref = ZOO["LunarLander-v3"]["reference"]
+    lo, hi = ref["mean_reward"] - ref["std_reward"], ref["mean_reward"] + ref["std_reward"]
+    assert passes(hi - 1, ref["n_timesteps"], ref) and passes(lo + 1, ref["n_timesteps"], ref)
+    assert not passes(lo - 1, ref["n_timesteps"], ref)
+    assert not passes(ref["mean_reward"], ref["n_timesteps"] // 2, ref)
+
+
+def test_controls_smoke_writes_results_beside_the_reference(tmp_path):
+    res = run_controls("smoke", tmp_path, quiet=True)
+    for name in ("config.json", "results.json", "metrics.csv", "table.md",
+                 "controls_curves.png"):
+        assert (tmp_path / name).exists(), name
+    assert res["complete"] and not res["pending"]
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    for env_id, cell in on_disk["envs"].items():
+        assert cell["reference"]["mean_reward"] == ZOO[env_id]["reference"]["mean_reward"]
+        assert "rl-baselines3-zoo" in cell["reference"]["source"]
+        seed = cell["per_seed"]["0"]
+        assert seed["final_episodes"] == 2 and np.isfinite(seed["final_mean"])
+        assert cell["passes"] is False  # 400 steps is not the reference's budget
+    assert "70.236 ± 225.491" in res["table_md"]
+    # a rerun into the same directory reloads the finished parts: the same numbers
+    again = run_controls("smoke", tmp_path, quiet=True)
+    assert again["envs"] == res["envs"]
+
+
+def test_qrdqn_learns_cartpole_with_the_zoo_settings():
+    """The zoo's CartPole settings at 12k of its 50k steps: a random policy scores ~22 and an
+    untrained greedy one ~10; seeds 0-2 reached 126-169 here."""
+    cfg = AgentConfig(**zoo_config("CartPole-v1", 12_000))
+    agent, _ = train([cfg], "CartPole-v1", [0], 12_000, progress=False)
+    returns = evaluate_episodes(agent, "CartPole-v1", [10_000], None, 10)[0]
+    assert returns.mean() >= 75, returns
