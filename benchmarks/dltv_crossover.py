@@ -4,9 +4,9 @@ Evaluates DLTV's criterion (Sec. 3.1.2) and p-DLTV's (Alg. 2) at s2 on the *exac
 laws (quantiles of Z*(s2, .) at the levels (2i-1)/2N) for every reading of what t counts
 (``dltv_clock``), of the bonus scale (``dltv_sigma``) and every c of Table A.1's grid, with
 Table A.1's N-Chain learner (N = 200, 500 start steps, batch 64, 2*10^4 steps). No training:
-this is the ceiling the readings put on DLTV's count even with perfectly learned
-distributions (``distalign.experiments.nchain_design.dltv_preference``). The same table is
-part of ``distalign reproduce nchain-design``'s table.md.
+this is what each reading does with perfectly learned distributions
+(``distalign.experiments.nchain_design.dltv_preference``). The same table is part of
+``distalign reproduce nchain-design``'s table.md, beside the trained runs.
 
     .venv/bin/python benchmarks/dltv_crossover.py                 # seconds
     .venv/bin/python benchmarks/dltv_crossover.py --setting 1,17

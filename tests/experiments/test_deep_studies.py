@@ -59,6 +59,12 @@ def test_atari_smoke_reports_human_normalised_scores_and_table(tmp_path):
     (["reproduce", "atari", "--preset", "smoke", "--games", "NotAGame"], "NotAGame"),
 ])
 def test_reproduce_atari_bad_options(tmp_path, capsys, argv, message):
-    assert main([*argv, "--out", str(tmp_path), "--quiet"]) == 2
+    """Refused with exit status 2 and one line, whether argparse (a closed set of choices)
+    or the study itself refuses it."""
+    try:
+        code = main([*argv, "--out", str(tmp_path), "--quiet"])
+    except SystemExit as e:
+        code = e.code
+    assert code == 2
     err = capsys.readouterr().err
     assert err.startswith("distalign: error:") and message in err and len(err.splitlines()) == 1

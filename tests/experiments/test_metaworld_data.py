@@ -79,9 +79,13 @@ def test_bad_requests_are_refused(tmp_path, capsys):
         generate("button-press", "homogeneous", "sparse", 7, tmp_path, sigmas=SIGMAS)
     assert main(["data", "metaworld", "--task", "laundry", "--segments", "4",
                  "--sigma-p20", "1", "--sigma-p50", "1", "--out", str(tmp_path)]) == 2
-    assert main(["data", "minari", "--task", "button-press", "--segments", "4",
-                 "--out", str(tmp_path)]) == 2
-    assert "unknown dataset source" in capsys.readouterr().err
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as refused:  # a closed set: argparse refuses the choice
+        main(["data", "minari", "--task", "button-press", "--segments", "4",
+              "--out", str(tmp_path)])
+    assert refused.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'minari'" in err and len(err.splitlines()) == 1
 
 
 def test_a_rerun_reuses_the_calibration(tmp_path, monkeypatch):

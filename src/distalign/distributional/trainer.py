@@ -186,9 +186,9 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
 
     Run r depends only on ``configs[r]``, ``seeds[r]`` and ``env_kwargs[r]``: its network,
     its random streams and its environment all come from its own seed (``docs/seeds.md``),
-    so it is the run ``train([configs[r]], env_id, [seeds[r]], ...)`` would give (the same
-    actions and rewards; parameters equal to float rounding, as batched kernels may round
-    differently).
+    so it is the run ``train([configs[r]], env_id, [seeds[r]], ...)`` gives: the same random
+    draws, hence the same actions, rewards and evaluations unless float rounding flips a
+    decision, and parameters equal to float rounding (batched kernels may round differently).
 
     With ``checkpoint`` set, the agent state and the logs are saved every
     ``checkpoint_interval`` steps and, if the file exists, training resumes from it.

@@ -138,8 +138,9 @@ def dltv_preference(setting, c: float, clock: str = "steps", sigma: str = "std",
     LEFT with probability Phi(gap / (c sqrt(ln T/T) (sR - sL))). Returns the spreads, the
     step from which DLTV prefers LEFT for the rest of the run (None: never within
     ``steps``), and the share of the learning steps (start_steps, steps] at which each
-    prefers LEFT -- a ceiling on the share of s2 decisions that can be LEFT even with
-    exact distributions.
+    prefers LEFT, for distributions learned exactly. Learned ones differ: quantile
+    regression pulls the two right-end modes inward, which shrinks sigma_+ of (s2, right)
+    and moves the crossover earlier, so trained runs can turn LEFT sooner than this.
     """
     import torch
     from scipy.special import ndtr
