@@ -107,3 +107,18 @@ def test_a_database_is_tied_to_one_query_folder(tmp_path, qdir):
     s.bind_queries(qset.digest, qset.queries)  # the same folder again: fine
     with pytest.raises(UserError, match="another query folder"):
         s.bind_queries("0" * 64, qset.queries)
+
+
+def test_a_token_never_starts_with_a_dash(tmp_path, monkeypatch):
+    """One urlsafe token in 64 starts with '-', which ``--token -abc`` reads as an option."""
+    import secrets
+
+    from distalign.label import store as store_mod
+
+    drawn = iter(["-leading-dash", "-again", "fine-token"])
+    monkeypatch.setattr(secrets, "token_urlsafe", lambda n: next(drawn))
+    assert store_mod.new_token() == "fine-token"
+    s = Store(tmp_path / "l.sqlite")
+    monkeypatch.setattr(secrets, "token_urlsafe", lambda n, it=iter(["-x", "ok"]): next(it))
+    assert s.add_annotator("carol") == "ok"
+    s.close()

@@ -144,6 +144,14 @@ MIGRATIONS: tuple[Callable, ...] = (_migration_1, _migration_2)
 # ----------------------------------------------------------------------------- the store
 
 
+def new_token() -> str:
+    """A fresh 256-bit URL-safe token that never starts with ``-``: one in 64 of
+    ``secrets.token_urlsafe`` does, and ``--token -abc`` would then read as an option."""
+    while (token := secrets.token_urlsafe(32)).startswith("-"):
+        pass
+    return token
+
+
 class Store:
     """All reads and writes of the label database. Thread-safe: writes are serialised by a
     lock (SQLite has one writer anyway), reads run concurrently."""
@@ -263,7 +271,7 @@ class Store:
         require(isinstance(name, str) and 1 <= len(name) <= 128 and name.isprintable(),
                 f"annotator name must be 1-128 printable characters, got {name!r}")
         require(role in ROLES, f"role must be one of {', '.join(ROLES)}, got {role!r}")
-        token = secrets.token_urlsafe(32)
+        token = new_token()
         sa = _sa()
         a = self.t["annotators"]
         with self._lock, self.engine.begin() as c:
