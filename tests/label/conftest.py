@@ -129,8 +129,12 @@ class ThreadServer:
 
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
+        # log_config=None: uvicorn's default dictConfig would close every existing logging
+        # handler, and absl's (imported by rliable in earlier tests) then closes the stream it
+        # holds -- pytest's capture of an earlier test -- and the session dies.
         self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port,
-                                                    log_level="error", lifespan="off"))
+                                                    log_level="error", lifespan="off",
+                                                    log_config=None))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def __enter__(self) -> str:
