@@ -636,8 +636,10 @@ def test_train_subprocess_exits_2_on_a_flipped_checkpoint(run_dir):
                           capture_output=True, text=True, timeout=300,
                           env={**os.environ, "PYTHONWARNINGS": "ignore"})
     assert done.returncode == 2, done.stderr
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("distalign: error:"), lines
+    # the run's own warnings (PQR's schedule at 300 steps) may precede the error line
+    lines = [ln for ln in done.stderr.strip().splitlines()
+             if not ln.startswith("distalign: warning:")]
+    assert len(lines) == 1 and lines[0].startswith("distalign: error:"), done.stderr
     assert "checkpoint.pt" in lines[0] and "content checksum mismatch" in lines[0]
 
 
