@@ -15,7 +15,7 @@ case "${1:-core}" in
         mods="distalign numpy scipy gymnasium matplotlib rich numba"
         stamps=".venv/.distalign-installed .venv/.distalign-installed-test" ;;
   test) spec=".[test]"
-        mods="distalign pytest ruff hypothesis build mkdocs material mkdocstrings
+        mods="distalign pytest xdist ruff hypothesis build mkdocs material mkdocstrings
               metaworld ale_py cv2 rliable minatar ray Box2D
               fastapi uvicorn sqlalchemy httpx playwright"
         stamps=".venv/.distalign-installed-test" ;;

@@ -21,7 +21,7 @@ import pytest
 from docblocks import python_blocks, run_blocks
 
 ROOT = Path(__file__).resolve().parents[2]
-DEV_ONLY = ("pytest", "hypothesis", "ruff", "build", "mkdocs", "material", "mkdocstrings")
+DEV_ONLY = ("pytest", "xdist", "hypothesis", "ruff", "build", "mkdocs", "material", "mkdocstrings")
 
 # A sitecustomize.py on PYTHONPATH runs at interpreter start, also under the console script.
 # Blocked modules are "found" without an origin (libraries probing with find_spec, as torch

@@ -89,14 +89,16 @@ def soft_value_iteration(mdp: DiscountedMDP, alpha: float, tol: float = 1e-12,
     (Ziebart's relation, §5.1). Soft Bellman backups are a gamma-contraction; iterate until
     the sup-norm step is below tol (1 - gamma), which bounds the error by tol.
 
-    Returns (Q* (S, A), V* (S,), pi* (S, A))."""
-    from scipy.special import logsumexp
+    Returns (Q* (S, A), V* (S,), pi* (S, A)).
 
+    The log-sum-exp is numpy's ``logaddexp.reduce`` (stable, pairwise): scipy's
+    ``logsumexp`` costs ~40x more per call on these small (S, A) arrays, and the studies
+    call this backup hundreds of thousands of times."""
     _check_alpha(alpha)
     V = np.zeros(mdp.S)
     for _ in range(max_iter):
         Q = mdp.reward + mdp.gamma * mdp.P @ V
-        V_new = alpha * logsumexp(Q / alpha, axis=-1)
+        V_new = alpha * np.logaddexp.reduce(Q / alpha, axis=-1)
         done = np.max(np.abs(V_new - V)) <= tol * (1 - mdp.gamma)
         V = V_new
         if done:

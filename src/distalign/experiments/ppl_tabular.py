@@ -216,6 +216,22 @@ def ground_truth(mdp: DiscountedMDP, design: dict | None = None) -> dict:
                 mdp, np.full((mdp.S, mdp.A), 1.0 / mdp.A), ALPHA)[1])}
 
 
+_GT_MEMO: dict[int, dict] = {}
+
+
+def _ground_truth_of(mdp_spec: dict, kind: str | dict) -> dict:
+    """:func:`ground_truth` of a spec and a behaviour kind, computed once per process: every
+    cell job of one MDP and kind needs the same exact solution (read-only)."""
+    key = hash_key(mdp_spec, kind)
+    if key not in _GT_MEMO:
+        if len(_GT_MEMO) >= 64:
+            _GT_MEMO.clear()
+        design = design_of(kind)
+        _GT_MEMO[key] = ground_truth(build_mdp(mdp_spec),
+                                     None if design["family"] == "eps" else design)
+    return _GT_MEMO[key]
+
+
 def _behaviour_names(gt: dict, design: dict) -> list[str]:
     if design["family"] == "eps":
         return list(design["eps"])
@@ -287,7 +303,7 @@ def make_data(mdp_spec: dict, kind: str | dict, pairing: str, seeds: list[int], 
 
     mdp = build_mdp(mdp_spec)
     design = design_of(kind)
-    gt = ground_truth(mdp, None if design["family"] == "eps" else design)
+    gt = _ground_truth_of(mdp_spec, kind)
     per_seed, obs, act, lab, pairs, scores = [], [], [], [], [], []
     for seed in seeds:
         rng = np.random.default_rng([seed, hash_key(mdp_spec, kind, pairing)])
@@ -380,8 +396,7 @@ def cell_job(mdp_spec: dict, kind: str | dict, pairing: str, method: str, cfg: d
 
     torch.set_num_threads(1)
     mdp = build_mdp(mdp_spec)
-    design = design_of(kind)
-    gt = ground_truth(mdp, None if design["family"] == "eps" else design)
+    gt = _ground_truth_of(mdp_spec, kind)
     data, per_seed = make_data(mdp_spec, kind, pairing, seeds, T, M, flip,
                                Path(dataset_dir) if dataset_dir else None, label_rule,
                                label_model)
