@@ -131,13 +131,15 @@ def save_torch(path: Path, obj) -> None:
     _write_atomically(path, lambda f: torch.save(obj, f))
 
 
-def _jsonable(x):
+def jsonable(x):
+    """``x`` with numpy scalars and arrays as Python numbers and lists, mapping keys as
+    strings and non-finite floats as None (JSON null): what strict JSON accepts."""
     if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
+        return jsonable(x.tolist())
     if isinstance(x, (np.integer,)):
         return int(x)
     if isinstance(x, (np.floating,)):
@@ -148,7 +150,7 @@ def _jsonable(x):
 
 
 def write_json(path: Path, obj) -> None:
-    write_bytes(path, (json.dumps(_jsonable(obj), indent=2) + "\n").encode())
+    write_bytes(path, (json.dumps(jsonable(obj), indent=2) + "\n").encode())
 
 
 def write_text(path: Path, text: str) -> None:
@@ -163,7 +165,7 @@ def write_csv(path: Path, rows: Iterable[Mapping], fieldnames: list[str] | None 
     w = csv.DictWriter(buf, fieldnames=fieldnames, lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow({k: _jsonable(r.get(k, "")) for k in fieldnames})
+        w.writerow({k: jsonable(r.get(k, "")) for k in fieldnames})
     write_bytes(path, buf.getvalue().encode())
 
 

@@ -47,7 +47,7 @@ from typing import Any, Literal
 from distalign import __version__
 from distalign.errors import UserError
 from distalign.integrity import config_hash
-from distalign.io import OutputError, _jsonable, output_error, write_bytes, write_observers
+from distalign.io import OutputError, jsonable, output_error, write_bytes, write_observers
 
 LOCK_NAME = ".distalign.lock"
 RECORD_NAME = "run.json"
@@ -216,7 +216,7 @@ class RunDir:
                  overwrite: bool = False, match: Literal["config", "kind"] = "config") -> None:
         self.out = Path(out)
         self.kind = kind
-        self.config = json.loads(json.dumps(_jsonable(dict(config))))
+        self.config = json.loads(json.dumps(jsonable(dict(config))))
         self.hash = config_hash(dict(config))  # the hash checkpoints carry (integrity.py)
         self.overwrite = overwrite
         self.match = match

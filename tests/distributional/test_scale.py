@@ -45,7 +45,7 @@ def test_unknown_mode_and_env():
         make_run_envs("NoSuchEnv-v9", [0])
 
 
-def test_checkpoint_without_replay_resumes_and_refills(tmp_path, capsys):
+def test_checkpoint_without_replay_resumes_and_refills(tmp_path, caplog):
     """A checkpoint without replay resumes the networks and counters, says so, and learns
     again only after refilling ``start_steps`` transitions."""
     cfg = AgentConfig(algo="pqr", **TINY)
@@ -67,7 +67,7 @@ def test_checkpoint_without_replay_resumes_and_refills(tmp_path, capsys):
     agent, log = train([cfg], "CartPole-v1", [0], 300, progress=False, checkpoint=ck,
                        checkpoint_interval=100, eval_interval=50, eval_episodes=1,
                        checkpoint_replay=False)
-    err = capsys.readouterr().err
+    err = caplog.text  # a distalign warning, through logging
     assert "holds no replay buffer" in err and "learning resumes at step 120" in err
     assert agent.learn_from == 120 and agent.t == 300
     # updates: steps 21..100 before the checkpoint, 121..300 after (one per step)

@@ -119,6 +119,7 @@ def test_a_token_never_starts_with_a_dash(tmp_path, monkeypatch):
     monkeypatch.setattr(secrets, "token_urlsafe", lambda n: next(drawn))
     assert store_mod.new_token() == "fine-token"
     s = Store(tmp_path / "l.sqlite")
-    monkeypatch.setattr(secrets, "token_urlsafe", lambda n, it=iter(["-x", "ok"]): next(it))
+    again = iter(["-x", "ok"])
+    monkeypatch.setattr(secrets, "token_urlsafe", lambda n: next(again))
     assert s.add_annotator("carol") == "ok"
     s.close()

@@ -239,13 +239,13 @@ class QuantileAgent:
             table, sorted_flat = self._table(net, sort)
             r, s, a, n = table.shape
             if actions is None:
-                actions = self.scores(table, draw, criterion).argmax(dim=-1).gather(1, obs)
+                actions = C.greedy_with_ties(self.scores(table, draw, criterion)).gather(1, obs)
             flat = sorted_flat if sort else table.reshape(r, s * a, n)
             idx = (obs * a + actions).unsqueeze(-1).expand(-1, -1, n)
             return flat.gather(1, idx), actions
         q = net(self._as_input(obs))
         if actions is None:
-            actions = self.scores(q, draw, criterion).argmax(dim=-1)
+            actions = C.greedy_with_ties(self.scores(q, draw, criterion))
         n = q.shape[-1]
         rows = q.gather(2, actions[..., None, None].expand(-1, -1, 1, n)).squeeze(2)
         return rows, actions
@@ -344,7 +344,7 @@ class QuantileAgent:
             return self.gens.randint(self.n_actions).numpy()
         self._draw = self.draw(t)
         q = self.quantiles(self.net, self.to_tensor(obs))
-        actions = self.scores(q, self._draw).argmax(dim=-1).squeeze(1).cpu()
+        actions = C.greedy_with_ties(self.scores(q, self._draw)).squeeze(1).cpu()
         if self.algo.epsilon_greedy:
             actions = self._epsilon_mix(actions, self.epsilon(t))
         return actions.numpy()
@@ -353,7 +353,7 @@ class QuantileAgent:
     def act_eval(self, obs, epsilon: float | None = None) -> np.ndarray:
         """Evaluation actions: greedy on the mean with epsilon_eval (Table A.1)."""
         q = self.quantiles(self.net, self.to_tensor(obs), self.eval_gens)
-        actions = C.quantile_mean(q).argmax(dim=-1).squeeze(1).cpu()
+        actions = C.greedy_with_ties(C.quantile_mean(q)).squeeze(1).cpu()
         eps = self.cfg.eps_eval if epsilon is None else epsilon
         return self._epsilon_mix(actions, eps, self.eval_gens).numpy()
 
@@ -451,8 +451,8 @@ class QuantileAgent:
         cfg = self.cfg
         with torch.no_grad():
             x2 = self._as_input(next_obs)
-            a_star = C.quantile_mean(self.target_net(x2, self._levels(next_obs, cfg.iqn_k))
-                                     ).argmax(dim=-1)  # (R, B)
+            a_star = C.greedy_with_ties(C.quantile_mean(
+                self.target_net(x2, self._levels(next_obs, cfg.iqn_k))))  # (R, B)
             z = self.target_net(x2, self._levels(next_obs, cfg.iqn_n_prime))  # (R, B, A, N')
             theta = z.gather(2, a_star[..., None, None].expand(-1, -1, 1, z.shape[-1]))
             not_done = (1.0 - terminated).unsqueeze(-1)

@@ -6,7 +6,6 @@ checkpointing; the learning rule lives entirely in :class:`QuantileAgent`.
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -231,9 +230,8 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
     if checkpoint is not None and Path(checkpoint).exists():
         loop = _load(checkpoint, agent, log, config_hash=config_hash)
         if not agent.replay_restored:
-            print(f"distalign: {checkpoint} holds no replay buffer: resuming at step {agent.t} "
-                  f"with an empty buffer; learning resumes at step {agent.learn_from}",
-                  file=sys.stderr)
+            integrity.warn(f"{checkpoint} holds no replay buffer: resuming at step {agent.t} "
+                           f"with an empty buffer; learning resumes at step {agent.learn_from}")
     obs, ep_ret, loss_acc, loss_n = _restore_loop(checkpoint, loop, env, r, agent)
     if obs is None:  # a fresh episode
         obs, _ = env.reset(seed=_reset_seeds(env, seeds, agent.t))

@@ -367,7 +367,7 @@ def _pyplot():
     return plt
 
 
-def _kilo(ax, axis: str = "x") -> None:
+def kilo_ticks(ax, axis: str = "x") -> None:
     """Tick labels 5k, 10k, 20k instead of 5000, 10000 (and at most 5 of them)."""
     from matplotlib.ticker import FuncFormatter, MaxNLocator
 
@@ -453,8 +453,8 @@ def _curves(cells, algos, settings, steps, out: Path, preset: str, n_reps: int) 
     ax.set_xlabel("agent steps")
     ax.set_ylabel(f"cumulative {COUNTS[PRIMARY]}")
     ax.set_ylim(bottom=0)
-    _kilo(ax, "x")
-    _kilo(ax, "y")
+    kilo_ticks(ax, "x")
+    kilo_ticks(ax, "y")
     ax.set_title(f"Fig. 3.6, setting {setting_key(main)}: preset {preset}, {n_reps} replicates "
                  "each", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")

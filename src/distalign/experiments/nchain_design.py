@@ -369,7 +369,7 @@ def _pyplot():
 
 def _plot_cells(results: dict, out: Path) -> None:
     """design_counts.png: primary count per cell and algorithm, every replicate a dot."""
-    from distalign.experiments.nchain import _kilo
+    from distalign.experiments.nchain import kilo_ticks
 
     plt = _pyplot()
     cells = results["cells"]
@@ -386,7 +386,7 @@ def _plot_cells(results: dict, out: Path) -> None:
         ax.set_xticks(x, labels, fontsize=6)
         ax.set_title(LABELS[a], fontsize=10)
         ax.set_ylim(bottom=0)
-        _kilo(ax, "y")
+        kilo_ticks(ax, "y")
     axes[0][0].set_ylabel(f"{COUNTS[PRIMARY]} (dots: runs, bar: mean)")
     fig.suptitle(f"N-Chain {results['setting']}: count by width / lr / init; preset "
                  f"{results['preset']}, {results['n_replicates']} replicates; dashed: oracle",
@@ -399,7 +399,7 @@ def _plot_readings(results: dict, out: Path) -> None:
     """dltv_readings.png: the text's count per DLTV / p-DLTV reading -- LEFT at any step, and
     with every end-state step counted as a_1 -- with the dissertation's (5,13) value as a
     line."""
-    from distalign.experiments.nchain import _kilo
+    from distalign.experiments.nchain import kilo_ticks
 
     plt = _pyplot()
     algos = sorted({r["algo"] for r in results["readings"]}, key=list(LABELS).index)
@@ -423,7 +423,7 @@ def _plot_readings(results: dict, out: Path) -> None:
                       rotation=30, ha="right", fontsize=7)
         ax.set_title(LABELS[a], fontsize=10)
         ax.set_ylim(0, results["oracle"]["left_all"])
-        _kilo(ax, "y")
+        kilo_ticks(ax, "y")
         ax.legend(fontsize=7, loc="upper left")
     axes[0][0].set_ylabel("the text's count (bar: mean of red)")
     fig.suptitle(f"DLTV readings, N-Chain {results['setting']}; preset {results['preset']}, "
