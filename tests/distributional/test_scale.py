@@ -23,6 +23,7 @@ def test_lunarlander_v2_points_to_v3():
 
 
 def test_lunarlander_protocol_is_pinned():
+    pytest.importorskip("Box2D", reason="LunarLander needs the 'box2d' extra")
     env = make_run_envs("lunarlander", [0, 1])
     spec = env.envs[0].spec
     assert spec.id == "LunarLander-v3"
