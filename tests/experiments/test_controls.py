@@ -64,7 +64,7 @@ def test_controls_smoke_writes_results_beside_the_reference(tmp_path):
     res = run_controls("smoke", tmp_path, quiet=True)
     for name in ("config.json", "results.json", "metrics.csv", "table.md",
                  "controls_curves.png"):
-        assert (tmp_path / name).exists(), name
+        assert (tmp_path / name).stat().st_size > 0, name
     assert res["complete"] and not res["pending"]
     on_disk = json.loads((tmp_path / "results.json").read_text())
     for env_id, cell in on_disk["envs"].items():

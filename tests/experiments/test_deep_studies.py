@@ -15,7 +15,7 @@ def test_lunarlander_smoke_writes_the_contract(tmp_path):
     res = run_lunarlander("smoke", tmp_path, quiet=True, workers=1)
     for name in ("config.json", "results.json", "metrics.csv", "table.md",
                  "lunarlander_curves.png"):
-        assert (tmp_path / name).exists(), name
+        assert (tmp_path / name).stat().st_size > 0, name
     cell = res["cells"]["LunarLander-v3/pqr"]
     assert cell["eval_steps"] == [150, 300]
     # best is the max over evaluations of each seed, then the mean over seeds
@@ -40,6 +40,7 @@ def test_minatar_smoke_trains_iqn_and_pqr_on_the_conv_torso(tmp_path):
     assert set(res["cells"]) == {"minatar:breakout/pqr", "minatar:breakout/iqn"}
     cfg = json.loads((tmp_path / "config.json").read_text())
     assert cfg["preset"] == "smoke" and cfg["cells"] == ["minatar:breakout"]
+    assert (tmp_path / "minatar_curves.png").stat().st_size > 0
 
 
 def test_atari_smoke_reports_human_normalised_scores_and_table(tmp_path):
@@ -51,6 +52,7 @@ def test_atari_smoke_reports_human_normalised_scores_and_table(tmp_path):
     assert "| Pong" in table and "Breakout" not in table  # only the games that were run
     assert "21.0" in table  # the reported PQR column of Table A.2
     assert "IQM" in table and "optimality gap" in table
+    assert (tmp_path / "atari_curves.png").stat().st_size > 0
 
 
 @pytest.mark.parametrize("argv, message", [

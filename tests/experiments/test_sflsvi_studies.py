@@ -119,6 +119,9 @@ def test_tracking_study_follows_the_contract(tracking):
     for name in ("config.json", "metrics.csv", "results.json", "table.md",
                  "moment_tracking_riverswim.png", "density_random.png"):
         assert (out / name).stat().st_size > 0, name
+    for mdp in res["mdps"]:  # every MDP's two figures
+        for name in (f"moment_tracking_{mdp}.png", f"density_{mdp}.png"):
+            assert (out / name).stat().st_size > 0, name
     for entry in res["mdps"].values():
         methods = entry["methods"]
         assert "sf-lsvi (pi^k eval)" in methods and "quantile DP (4)" in methods

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from distalign.experiments.common import Job, check_preset, load_part, run_jobs
+from distalign.experiments.figures import kilo_ticks, pyplot
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 
 BENCHMARK = ("DLR-RM/rl-baselines3-zoo, benchmark.md (python -m rl_zoo3.benchmark; one trained "
@@ -80,6 +81,10 @@ ZOO: dict[str, dict] = {
 }
 
 ENVS = tuple(ZOO)
+
+#: The returns an episode can give, where bounded (CartPole: 0 to its 500-step limit); the
+#: figure's reference span is cut to it.
+RETURN_RANGE: dict[str, tuple[float, float]] = {"CartPole-v1": (0.0, 500.0)}
 
 # smoke: seconds, tiny learners (a pipeline check); quick: CartPole at the zoo budget, 3
 # seeds, and one LunarLander seed; paper: the zoo budget, 3 seeds of each.
@@ -290,24 +295,33 @@ def _write(results: dict, out: Path) -> None:
 
 
 def _curves(results: dict, out: Path) -> None:
-    import matplotlib
+    """controls_curves.png: every seed's evaluation curve beside the zoo's reference.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    Seeds are drawn one by one, not as a band: a control has 1-3 seeds and the question is
+    whether each reaches the reference. The grey span is the zoo's own mean +- std over its
+    evaluation episodes (its statistic, one agent), cut to the returns this environment can
+    give, and the legend says so; the title carries the preset and seeds done / planned."""
+    plt = pyplot()
     envs = list(results["envs"])
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.2), squeeze=False,
+                             layout="constrained")
     for ax, env_id in zip(axes[0], envs, strict=True):
         c = results["envs"][env_id]
         for s, d in c["per_seed"].items():
             ax.plot(d["eval_steps"], d["eval_returns"], alpha=0.8, label=f"seed {s}")
         ref = c["reference"]
+        lo, hi = RETURN_RANGE.get(env_id, (-np.inf, np.inf))
         ax.axhline(ref["mean_reward"], color="k", ls="--", lw=1,
                    label=f"zoo {ref['mean_reward']:.0f} ± {ref['std_reward']:.0f}")
-        ax.axhspan(ref["mean_reward"] - ref["std_reward"],
-                   ref["mean_reward"] + ref["std_reward"], color="k", alpha=0.07)
-        ax.set_title(f"QR-DQN, {env_id}", fontsize=9)
+        ax.axhspan(max(lo, ref["mean_reward"] - ref["std_reward"]),
+                   min(hi, ref["mean_reward"] + ref["std_reward"]), color="k", alpha=0.07,
+                   label="zoo mean ± std over its episodes")
+        ax.set_title(f"QR-DQN, {env_id}: {c['seeds_done']}/{c['seeds_planned']} seeds",
+                     fontsize=9)
         ax.set_xlabel("agent steps")
+        kilo_ticks(ax, "x")
         ax.legend(fontsize=6)
     axes[0][0].set_ylabel("deterministic evaluation return")
+    fig.suptitle(f"Positive controls against rl-baselines3-zoo; preset {results['preset']}",
+                 fontsize=10)
     save_figure(fig, out / "controls_curves.png")

@@ -29,6 +29,7 @@ import numpy as np
 
 from distalign.errors import require
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import band_legend_entry, kilo_ticks, mean_band, n_seeds, pyplot
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 
 LABELS = {"pqr": "PQR", "pdltv": "p-DLTV", "dltv": "DLTV", "qrdqn": "QR-DQN", "iqn": "IQN",
@@ -209,7 +210,8 @@ def run_deep(study: str, preset: str, out: Path, quiet: bool = False, workers: i
         table += "\n" + _atari_summary(results, cells, p, seeds)
     results["table_md"] = table
     write_text(out / "table.md", table)
-    _curves(results, cells, p["algos"], out, study)
+    _curves(results, cells, p["algos"], out, study,
+            {f"{e}/{a}": res[k]["eval_returns"] for e, a, k in keys})
     write_json(out / "results.json", results)
     return results
 
@@ -271,27 +273,39 @@ def _atari_summary(results: dict, cells: list[str], p: dict, seeds: list[int]) -
     return "\n".join(text) + "\n"
 
 
-def _curves(results: dict, cells: list[str], algos: list[str], out: Path, study: str) -> None:
-    import matplotlib
+def _curves(results: dict, cells: list[str], algos: list[str], out: Path, study: str,
+            per_seed: dict) -> None:
+    """``<study>_curves.png``: evaluation return against agent steps, one panel per game.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    The band is a bootstrap interval of the mean over seeds (``per_seed``: cell -> (evals,
+    seeds)): with 2-5 seeds, mean +- std overstates how far apart the algorithms are and can
+    leave the game's score range; the title carries preset and seeds so a smoke or quick
+    figure is not mistaken for the paper's."""
+    plt = pyplot()
+    n = len(results["seeds"])
     cols = min(len(cells), 5)
     rows = -(-len(cells) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False,
+                             layout="constrained")
     for i, env_id in enumerate(cells):
         ax = axes[i // cols][i % cols]
         for a in algos:
-            c = results["cells"][f"{env_id}/{a}"]
-            ax.plot(c["eval_steps"], c["eval_mean"], label=LABELS.get(a, a))
+            key = f"{env_id}/{a}"
+            mean_band(ax, results["cells"][key]["eval_steps"], np.asarray(per_seed[key]).T,
+                      label=LABELS.get(a, a))
         ax.set_title(env_id, fontsize=8)
         ax.set_xlabel("agent steps")
-    axes[0][0].set_ylabel("evaluation return (mean over seeds)")
+        kilo_ticks(ax, "x")
+    axes[0][0].set_ylabel(f"evaluation return (mean over {n_seeds(n)})")
+    if n > 1:
+        band_legend_entry(axes[0][0])
     axes[0][0].legend(fontsize=6)
     for j in range(len(cells), rows * cols):
         axes[j // cols][j % cols].axis("off")
+    fig.suptitle(f"{study}: evaluation return; preset {results['preset']}, {n_seeds(n)}",
+                 fontsize=10)
     save_figure(fig, out / f"{study}_curves.png")
+    plt.close(fig)
 
 
 def run_lunarlander(preset: str, out: Path, quiet: bool = False, workers: int | None = None,

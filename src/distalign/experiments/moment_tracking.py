@@ -38,6 +38,7 @@ import numpy as np
 
 from distalign.envs.finite import EpisodicMDP, make_mdp, return_distribution, return_moments
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import band_legend_entry, kilo_ticks, mean_band, n_seeds, pyplot
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 from distalign.lsvi.config import LSVIConfig
 from distalign.lsvi.sflsvi import SFLSVI
@@ -238,8 +239,9 @@ def run_moment_tracking(preset: str, out: Path, quiet: bool = False,
         results["mdps"][m] = {"spec": spec, "methods": summary,
                               "projected_fraction": projected / checked if checked else 0.0,
                               "density": _density(spec, res[f"{m}__seed{seeds[0]}"],
-                                                  int(p["N_density"]), out, m)}
-        _error_figure(errs, methods, cps, m, N, out)
+                                                  int(p["N_density"]), out, m,
+                                                  preset=preset, seeds_total=len(seeds))}
+        _error_figure(errs, methods, cps, m, N, out, preset=preset)
     write_csv(out / "metrics.csv", rows)
     results["table_md"] = _table(results)
     write_text(out / "table.md", results["table_md"])
@@ -247,12 +249,14 @@ def run_moment_tracking(preset: str, out: Path, quiet: bool = False,
     return results
 
 
-def _density(spec: dict, job: dict, N_density: int, out: Path, name: str) -> dict:
-    """Reconstruct pi^K's return law at s_1 from N moments; W1 to the exact law; a figure."""
-    import matplotlib
+def _density(spec: dict, job: dict, N_density: int, out: Path, name: str, preset: str = "?",
+             seeds_total: int = 1) -> dict:
+    """Reconstruct pi^K's return law at s_1 from N moments; W1 to the exact law; a figure.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    The figure is one seed's policy (the first), drawn as CDFs because the exact law is
+    discrete; the title says which seed of how many and the preset, so it is not read as an
+    average over the seeds the table reports."""
+    plt = pyplot()
 
     from distalign.sketches.density import (
         gauss_quadrature_law,
@@ -269,7 +273,7 @@ def _density(spec: dict, job: dict, N_density: int, out: Path, name: str) -> dic
     _, Vm = return_moments(mdp, policy, N_density)
     exact_psi = Vm[0, s1, 1:] / H ** np.arange(N_density)
     out_d: dict = {"exact_atoms": len(atoms), "w1": {}}
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    fig, ax = plt.subplots(figsize=(5.5, 3.6), layout="constrained")
     ax.step(np.r_[0, atoms, H], np.r_[0, np.cumsum(probs), 1], where="post", color="k", lw=2,
             label="exact law")
     for label, psi in (("exact moments", exact_psi), ("SF-LSVI moments", job["density_moments"])):
@@ -299,33 +303,40 @@ def _density(spec: dict, job: dict, N_density: int, out: Path, name: str) -> dic
             label=f"quantile DP ({len(qa)} atoms)")
     ax.set_xlabel("return")
     ax.set_ylabel("CDF")
-    ax.set_title(f"{name}: return law of pi^K at s_1, reconstructed")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"{name}: return law of pi^K at s_1, reconstructed; preset {preset}, "
+                 f"seed 0 of {seeds_total}", fontsize=9)
     ax.legend(fontsize=6)
     save_figure(fig, out / f"density_{name}.png")
     plt.close(fig)
     return out_d
 
 
-def _error_figure(errs, methods, cps, name, N, out: Path) -> None:
-    import matplotlib
+def _error_figure(errs, methods, cps, name, N, out: Path, preset: str = "?") -> None:
+    """moment_tracking_<mdp>.png: |error| of each moment estimate against episodes, log-log.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, N, figsize=(3.6 * N, 3.2), squeeze=False)
+    Mean over seeds with a bootstrap interval of that mean: an absolute error is >= 0, and
+    mean +- std would dip below zero, i.e. off a log axis, exactly where the errors are small
+    and the comparison matters. Preset and seeds are in the title."""
+    plt = pyplot()
+    n_s = errs.shape[0]
+    fig, axes = plt.subplots(1, N, figsize=(3.6 * N, 3.2), squeeze=False, layout="constrained")
     for n in range(N):
         ax = axes[0][n]
         for j, meth in enumerate(methods):
-            m = errs[:, :, j, n].mean(0)
-            ax.plot(cps, np.maximum(m, 1e-6), label=meth,
-                    ls="-" if meth.startswith("sf") else "--")
+            mean_band(ax, cps, errs[:, :, j, n], label=meth, floor=1e-6,
+                      ls="-" if meth.startswith("sf") else "--")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        kilo_ticks(ax, "x")
         ax.set_xlabel("episode k")
         ax.set_title(f"n = {n + 1}")
     axes[0][0].set_ylabel("|error| of E[(Z/H)^n]")
+    if n_s > 1:
+        band_legend_entry(axes[0][-1])
     axes[0][-1].legend(fontsize=6)
-    fig.suptitle(f"{name}: moment estimates of pi^k at s_1 vs exact")
+    fig.suptitle(f"{name}: moment estimates of pi^k at s_1 vs exact; preset {preset}, "
+                 f"{n_seeds(n_s)}", fontsize=10)
     save_figure(fig, out / f"moment_tracking_{name}.png")
     plt.close(fig)
 

@@ -65,6 +65,13 @@ from distalign.envs.nchain import (
 )
 from distalign.errors import require
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import (
+    BAND_LABEL,
+    band_legend_entry,
+    bootstrap_mean_ci,
+    kilo_ticks,
+    pyplot,
+)
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 
 MAIN_ALGOS = ("qrdqn", "dltv", "pdltv", "pqr")
@@ -227,24 +234,6 @@ def fmt_count(summary: dict) -> str:
     return f"{summary['mean']:.0f} ± {summary['std']:.0f}"
 
 
-def bootstrap_mean_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
-                      axis: int = 0) -> tuple:
-    """Percentile-bootstrap interval of the mean over runs (``axis``). It stays inside the
-    runs' range, so a band of counts never goes below 0, which mean +- std does for the
-    bimodal N-Chain counts. Fixed resampling seed: the same runs give the same interval."""
-    v = np.moveaxis(np.asarray(values, dtype=np.float64), axis, 0)
-    n = v.shape[0]
-    if n < 2:
-        m = v.mean(0)
-        return (m, m) if v.ndim > 1 else (float(m), float(m))
-    idx = np.random.default_rng(0).integers(0, n, size=(resamples, n))
-    means = v[idx].mean(1)
-    q = np.quantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
-    if v.ndim == 1:
-        return float(q[0]), float(q[1])
-    return q[0], q[1]
-
-
 # ----------------------------------------------------------------------------------- Table 3.1
 def run_nchain(preset: str, out: Path, quiet: bool = False, workers: int | None = None,
                algos: tuple[str, ...] = MAIN_ALGOS, overrides: dict | None = None) -> dict:
@@ -358,34 +347,13 @@ def _table(results: dict, algos, settings, cfg: AgentConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def kilo_ticks(ax, axis: str = "x") -> None:
-    """Tick labels 5k, 10k, 20k instead of 5000, 10000 (and at most 5 of them)."""
-    from matplotlib.ticker import FuncFormatter, MaxNLocator
-
-    def fmt(v, _):
-        return f"{v / 1000:g}k" if abs(v) >= 1000 else f"{v:g}"
-
-    target = ax.xaxis if axis == "x" else ax.yaxis
-    target.set_major_locator(MaxNLocator(5))
-    target.set_major_formatter(FuncFormatter(fmt))
-
-
 def _densities(cells, algos, settings, out: Path, preset: str, n_reps: int) -> dict:
     """Fig. 3.5: the learned return distributions at (s2, left/right) against the exact laws.
 
     Drawn as the step CDF of the N learned quantiles themselves (every replicate, thin),
     beside the ground-truth CDF (dashed): a kernel density of 200 atoms would smear the two
     narrow modes into what it assumes, not what was learned."""
-    plt = _pyplot()
+    plt = pyplot()
     main = MAIN_SETTING if MAIN_SETTING in settings else settings[0]
     spec = NChainSpec(right_modes=main)
     laws = {LEFT: return_law(spec, GAMMA, START_STATE, 0),
@@ -428,7 +396,7 @@ def _densities(cells, algos, settings, out: Path, preset: str, n_reps: int) -> d
 def _curves(cells, algos, settings, steps, out: Path, preset: str, n_reps: int) -> None:
     """Fig. 3.6: cumulative primary count vs agent steps, mean and a 95 % bootstrap interval
     of the mean (+ every count's mean curve in metrics.csv)."""
-    plt = _pyplot()
+    plt = pyplot()
     rows = []
     grid = np.arange(CURVE_EVERY, steps + 1, CURVE_EVERY)
     for algo in algos:
@@ -448,8 +416,7 @@ def _curves(cells, algos, settings, steps, out: Path, preset: str, n_reps: int) 
         ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.18, lw=0)
     oracle = np.array([oracle_counts(int(t))[PRIMARY] for t in grid])
     ax.plot(grid, oracle, "k--", lw=1, label="oracle")
-    ax.fill_between([], [], [], color="grey", alpha=0.18,
-                    label="band: 95% bootstrap CI of the mean")
+    band_legend_entry(ax)
     ax.set_xlabel("agent steps")
     ax.set_ylabel(f"cumulative {COUNTS[PRIMARY]}")
     ax.set_ylim(bottom=0)
@@ -546,16 +513,26 @@ def run_sensitivity(preset: str, out: Path, quiet: bool = False,
 
 
 def _sens_plot(results, grid, out: Path, preset: str, n_reps: int) -> None:
-    plt = _pyplot()
+    """Fig. 3.7: W2 against the bonus scale. The band is a bootstrap interval of the mean
+    over replicates, not +- std: W2 is >= 0 and a few diverged replicates would send a
+    symmetric band below zero and hide whether the curves really differ."""
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5), layout="constrained")
     for algo in SENS_ALGOS:
+        w = np.asarray(results["algorithms"][algo]["w2_per_seed"], dtype=np.float64)  # (G, R)
         ax.plot(grid, results["algorithms"][algo]["w2_mean"], marker="o", label=LABELS[algo])
+        if w.shape[1] > 1:
+            lo, hi = bootstrap_mean_ci(w, axis=1)
+            ax.fill_between(grid, lo, hi, color=ax.lines[-1].get_color(), alpha=0.18, lw=0)
     ax.axhline(results["algorithms"]["qrdqn"]["w2_mean"], color="k", ls="--", label="QR-DQN")
+    if n_reps > 1:
+        band_legend_entry(ax, BAND_LABEL)
     ax.set_xscale("log")
+    ax.set_ylim(bottom=0)
     ax.set_xlabel("c (DLTV, p-DLTV) or Delta_0 (PQR)")
     ax.set_ylabel("W2 to N(8.1, 0.081^2)")
     ax.set_title(f"Fig. 3.7: hyperparameter sensitivity; preset {preset}, {n_reps} replicates",
                  fontsize=9)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     save_figure(fig, out / "fig3_7_sensitivity.png")
     plt.close(fig)

@@ -32,6 +32,7 @@ from distalign.distributional.config import DLTV_CLOCKS, DLTV_SIGMAS, AgentConfi
 from distalign.envs.nchain import START_STATE, NChainSpec, return_law
 from distalign.errors import require
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import kilo_ticks, pyplot
 from distalign.experiments.nchain import (
     COUNTS,
     GAMMA,
@@ -358,20 +359,12 @@ def _metrics(results: dict, out: Path) -> None:
     write_csv(out / "metrics.csv", rows)
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _plot_cells(results: dict, out: Path) -> None:
-    """design_counts.png: primary count per cell and algorithm, every replicate a dot."""
-    from distalign.experiments.nchain import kilo_ticks
+    """design_counts.png: primary count per cell and algorithm, every replicate a dot.
 
-    plt = _pyplot()
+    Dots rather than a band: the counts are bimodal (a run settles LEFT or it does not), and
+    with a handful of replicates the dots show that split where any interval would hide it."""
+    plt = pyplot()
     cells = results["cells"]
     labels = [f"{c['width']}\n{c['lr']:g}\n{c['init']}" for c in cells]
     fig, axes = plt.subplots(1, len(MAIN_ALGOS), figsize=(max(8, 1.1 * len(cells) * 2.2), 3.6),
@@ -398,10 +391,9 @@ def _plot_cells(results: dict, out: Path) -> None:
 def _plot_readings(results: dict, out: Path) -> None:
     """dltv_readings.png: the text's count per DLTV / p-DLTV reading -- LEFT at any step, and
     with every end-state step counted as a_1 -- with the dissertation's (5,13) value as a
-    line."""
-    from distalign.experiments.nchain import kilo_ticks
-
-    plt = _pyplot()
+    line. Each run is a dot, so the reader can see which reading lands near the text's number
+    for every replicate, not only on average."""
+    plt = pyplot()
     algos = sorted({r["algo"] for r in results["readings"]}, key=list(LABELS).index)
     if not algos:  # a sub-design without readings
         return

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import band_legend_entry, kilo_ticks, mean_band, n_seeds, pyplot
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 
 METHODS = ("sft", "cpl", "ppl", "ppl-det", "p-iql")
@@ -157,6 +158,7 @@ def run_ppl_metaworld(preset: str, out: Path, quiet: bool = False, workers: int 
         succ = np.stack([r["success"] for r in runs])  # (seeds, evals)
         mean_curve = succ.mean(0)
         cell = {"steps": runs[0]["steps"].tolist(), "mean_curve": mean_curve.tolist(),
+                "per_seed_curves": succ.tolist(),
                 "max_of_mean": float(mean_curve.max()) if mean_curve.size else float("nan"),
                 "final_mean": float(succ[:, -1].mean()) if succ.size else float("nan"),
                 "final_std": float(succ[:, -1].std()) if succ.size else float("nan")}
@@ -189,11 +191,14 @@ def _table(results: dict, p: dict) -> str:
 
 
 def _curves(results: dict, p: dict, out: Path) -> None:
-    import matplotlib
+    """learning_curves.png: success rate against gradient steps, one panel per task and data.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    The band is a bootstrap interval of the mean over seeds: a success rate lives in [0, 1]
+    and the interval stays inside the seeds' range, where mean +- std would not. Steps are
+    labelled 10k / 20k; the title says preset and seeds, so a smoke figure is not read as
+    Tables C.1 / C.3."""
+    plt = pyplot()
+    n = len(results["seeds"])
     combos = [(k, pr) for k in p["kinds"] for pr in p["pairings"]]
     fig, axes = plt.subplots(len(combos), len(p["tasks"]),
                              figsize=(4 * len(p["tasks"]), 3 * len(combos)), squeeze=False,
@@ -203,13 +208,17 @@ def _curves(results: dict, p: dict, out: Path) -> None:
             ax = axes[i][j]
             for method in METHODS:
                 c = results["cells"][f"{task}/{kind}/{pairing}/{method}"]
-                ax.plot(c["steps"], c["mean_curve"], label=LABELS[method],
-                        ls="--" if method == "ppl-det" else "-")
+                mean_band(ax, c["steps"], c["per_seed_curves"], label=LABELS[method],
+                          ls="--" if method == "ppl-det" else "-")
             ax.axvline(p["bc_steps"], color="k", ls=":", lw=0.8)
             ax.set_title(f"{task}, {kind} {pairing}", fontsize=8)
             ax.set_ylim(-0.05, 1.05)
             ax.set_xlabel("gradient steps (dotted: end of BC)")
+            kilo_ticks(ax, "x")
     axes[0][0].set_ylabel("success rate")
+    if n > 1:
+        band_legend_entry(axes[0][0])
     axes[0][0].legend(fontsize=6)
+    fig.suptitle(f"PPL on MetaWorld: preset {results['preset']}, {n_seeds(n)}", fontsize=10)
     save_figure(fig, out / "learning_curves.png")
     plt.close(fig)

@@ -31,14 +31,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import n_seeds, pyplot
 from distalign.experiments.ppl_tabular import (
     ALPHA,
     DOWNSTREAM_EPS,
     KINDS,
     VARIANT_LABELS,
     VARIANTS,
-    _ci,
     cell_job,
+    t_interval,
 )
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 from distalign.preference.tabular import TabularConfig
@@ -127,10 +128,10 @@ def run_ppl_mismatch(preset: str, out: Path, quiet: bool = False, workers: int |
             for variant in vs:
                 r = by[(name, lam, variant)]
                 entry["methods"][f"{variant}@{lam:g}"] = {
-                    k: dict(zip(("mean", "ci95"), _ci(r[k]), strict=True)) for k in METRICS}
+                    k: dict(zip(("mean", "ci95"), t_interval(r[k]), strict=True)) for k in METRICS}
                 if variant == "cpl":
                     continue
-                diff = {k: dict(zip(("mean", "ci95"), _ci(r[k] - cpl[k]), strict=True))
+                diff = {k: dict(zip(("mean", "ci95"), t_interval(r[k] - cpl[k]), strict=True))
                         | {"per_seed": (r[k] - cpl[k]).tolist()} for k in METRICS}
                 entry["ppl_minus_cpl"][f"{variant}@{lam:g}"] = diff
                 rows.append({"point": name, "family": family, "knob": knob, "lam": lam,
@@ -138,7 +139,7 @@ def run_ppl_mismatch(preset: str, out: Path, quiet: bool = False, workers: int |
                              "mismatch_mean": float(mm.mean()),
                              **{f"delta_{k}_{s}": diff[k][s] for k in METRICS
                                 for s in ("mean", "ci95")}})
-        entry["mismatch"] = dict(zip(("mean", "ci95"), _ci(mm), strict=True))
+        entry["mismatch"] = dict(zip(("mean", "ci95"), t_interval(mm), strict=True))
         results["points"][name] = entry
     write_csv(out / "metrics.csv", rows)
     results["table_md"] = _table(results, variants)
@@ -188,16 +189,20 @@ def _table(results: dict, variants: dict) -> str:
 
 
 def _figure(results: dict, variants: dict, out: Path) -> None:
-    import matplotlib
+    """ppl_minus_cpl_vs_mismatch.png: PPL - CPL against the measured mismatch rate.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    A difference can have either sign, so the table's symmetric 95 % t-interval of the mean
+    is the right bar here and the figure uses it too (the legend says so). Constrained layout
+    and a suptitle replace tight_layout and a loose fig.text, which overlapped the panels;
+    the title carries the preset and the seeds."""
+    plt = pyplot()
 
     cols = [f"{v}@{lam:g}" for lam, vs in variants.items() for v in vs if v != "cpl"]
     panels = [("practical PPL", [c for c in cols if not c.startswith("ppl-exact")]),
               ("PPL-exact (regret model)", [c for c in cols if c.startswith("ppl-exact")])]
     panels = [pn for pn in panels if pn[1]]
-    fig, axes = plt.subplots(2, len(panels), figsize=(6.5 * len(panels), 7), squeeze=False)
+    fig, axes = plt.subplots(2, len(panels), figsize=(6.5 * len(panels), 7), squeeze=False,
+                             layout="constrained")
     markers = {"eps-mix": "o", "state-local": "s", "downstream": "^", "fork": "D"}
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for row, (key, ylabel) in enumerate((("normalized_soft_return", "Δ normalised soft return"),
@@ -219,11 +224,13 @@ def _figure(results: dict, variants: dict, out: Path) -> None:
             ax.axhline(0, color="k", lw=0.6)
             ax.set_xlabel("mismatch rate (CPL at π* vs label)")
             ax.set_ylabel(f"{ylabel}, PPL − CPL")
+            ax.set_xlim(left=0)
             if row == 0:
                 ax.set_title(title)
-                ax.legend(fontsize=7)
-    fig.text(0.01, 0.005, "markers: ○ eps-mix  □ state-local  △ downstream  ◇ fork",
-             fontsize=8)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+                ax.legend(fontsize=7, title="bars: 95% t-interval of the mean",
+                          title_fontsize=7)
+    fig.suptitle(f"PPL − CPL against the mismatch rate; preset {results['preset']}, "
+                 f"{n_seeds(len(results['seeds']))}\n"
+                 "markers: ○ eps-mix  □ state-local  △ downstream  ◇ fork", fontsize=10)
     save_figure(fig, out / "ppl_minus_cpl_vs_mismatch.png")
     plt.close(fig)

@@ -43,6 +43,7 @@ import numpy as np
 
 from distalign.errors import require
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import band_legend_entry, kilo_ticks, mean_band, n_seeds, pyplot
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 
 TASKS = ("button-press", "door-open", "drawer-open", "plate-slide", "sweep-into")
@@ -237,7 +238,8 @@ def _summarise(p: dict, cells: list, res: dict, seeds: list, preset: str) -> dic
         name = f"{group}/{task}/{method}/q{factor:g}/L{lookahead}"
         out["cells"][name] = {
             "steps": runs[0]["steps"].tolist(), "mean_curve": mean.tolist(),
-            "std_curve": succ.std(0).tolist(), "best_of_mean": float(mean.max()),
+            "std_curve": succ.std(0).tolist(), "per_seed_curves": succ.tolist(),
+            "best_of_mean": float(mean.max()),
             "final_mean": float(succ[:, -1].mean()), "final_std": float(succ[:, -1].std()),
             "feedback": int(runs[0]["feedback"][-1]) if runs[0]["feedback"].size else 0,
             "heldout_accuracy_last": _nanmean([_nanmean(r["heldout_accuracy"][-5:])
@@ -320,15 +322,25 @@ def _table(res: dict, p: dict) -> str:
 
 
 def _curves(res: dict, p: dict, out: Path) -> None:
-    import matplotlib
+    """online_curves.png (Fig. 5.6 / C.11) and ablations.png (Figs. C.12 / C.13).
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    A success rate lives in [0, 1]; mean +- std over 2-5 seeds ran outside it, so the band
+    is a bootstrap interval of the mean over seeds, which stays inside the seeds' range.
+    Environment steps are labelled 10k / 20k, and the titles say preset and seeds."""
+    plt = pyplot()
+    n = len(res["seeds"])
+    title = f"preset {res['preset']}, {n_seeds(n)}"
 
     def panel(ax, c, label, ls="-"):
-        x, m, s = np.array(c["steps"]), np.array(c["mean_curve"]), np.array(c["std_curve"])
-        ax.plot(x, m, ls, label=label)
-        ax.fill_between(x, m - s, m + s, alpha=0.15)
+        mean_band(ax, c["steps"], c["per_seed_curves"], label=label, ls=ls)
+
+    def finish(ax):
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel("environment steps")
+        kilo_ticks(ax, "x")
+        if n > 1:
+            band_legend_entry(ax)
+        ax.legend(fontsize=6)
 
     tasks = p["tasks"]
     fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3), squeeze=False,
@@ -338,10 +350,9 @@ def _curves(res: dict, p: dict, out: Path) -> None:
             c = res["cells"][f"main/{t}/{m}/q1/LNone"]
             panel(axes[0][j], c, f"{LABELS[m]} (#Pref {c['feedback']})")
         axes[0][j].set_title(t, fontsize=9)
-        axes[0][j].set_xlabel("environment steps")
-        axes[0][j].set_ylim(-0.05, 1.05)
-        axes[0][j].legend(fontsize=6)
+        finish(axes[0][j])
     axes[0][0].set_ylabel("success rate")
+    fig.suptitle(f"Online PPL vs PEBBLE (Fig. 5.6); {title}", fontsize=10)
     save_figure(fig, out / "online_curves.png")
     plt.close(fig)
     abl = p["ablation_tasks"]
@@ -362,8 +373,9 @@ def _curves(res: dict, p: dict, out: Path) -> None:
         axes[0][j].set_title(f"{t}: queries (Fig. C.12)", fontsize=9)
         axes[1][j].set_title(f"{t}: look-ahead (Fig. C.13)", fontsize=9)
         for i in range(2):
-            axes[i][j].set_ylim(-0.05, 1.05)
-            axes[i][j].legend(fontsize=6)
-            axes[i][j].set_xlabel("environment steps")
+            finish(axes[i][j])
+    for i in range(2):
+        axes[i][0].set_ylabel("success rate")
+    fig.suptitle(f"Online PPL ablations; {title}", fontsize=10)
     save_figure(fig, out / "ablations.png")
     plt.close(fig)

@@ -66,6 +66,7 @@ from distalign.envs.mismatch import (
 )
 from distalign.errors import require
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import bootstrap_mean_ci, n_seeds, pyplot
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 from distalign.preference.tabular import StackedData, TabularConfig, mismatch_rate, train_tabular
 
@@ -407,7 +408,9 @@ def cell_job(mdp_spec: dict, kind: str | dict, pairing: str, method: str, cfg: d
             "mismatch": np.array([dataset_mismatch(gt, seg, label_rule) for seg in per_seed])}
 
 
-def _ci(x: np.ndarray) -> tuple[float, float]:
+def t_interval(x: np.ndarray) -> tuple[float, float]:
+    """(mean, half-width of the 95 % Student-t interval of the mean) over seeds: the tables'
+    "mean ± ci95"; a single seed has no interval (0)."""
     if x.size < 2:
         return float(x.mean()), 0.0
     return float(x.mean()), float(stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1)
@@ -417,8 +420,8 @@ def _ci(x: np.ndarray) -> tuple[float, float]:
 def _cell(r: dict[str, np.ndarray]) -> dict:
     keys = ("normalized_soft_return", "normalized_return", "kl_star", "worst_action_mass",
             "mismatch")
-    return {k: dict(zip(("mean", "ci95"), _ci(r[k]), strict=True)) | {"per_seed": r[k].tolist()}
-            for k in keys if k in r}
+    return {k: dict(zip(("mean", "ci95"), t_interval(r[k]), strict=True))
+            | {"per_seed": r[k].tolist()} for k in keys if k in r}
 
 
 def _variant_cfg(variant: str, base: dict) -> tuple[str, dict]:
@@ -629,14 +632,17 @@ def _grid_table(grid: dict) -> list[str]:
 
 
 def _figure(results: dict, out: Path) -> None:
-    import matplotlib
+    """table5_2_tabular.png: Table 5.2's main cells as bars, one panel per MDP and label rule.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    Error bars are a bootstrap interval of the mean over seeds, from the per-seed values, not
+    the table's symmetric t-interval: the normalised soft return is at most 1 (pi* = 1) and a
+    symmetric bar around a mean near 1 would claim returns above the optimum. The title says
+    preset and seeds, so a smoke figure is not read as Table 5.2."""
+    plt = pyplot()
     names = list(results["mdps"])
+    n = len(results["seeds"])
     fig, axes = plt.subplots(len(RULES), len(names), figsize=(7 * len(names), 3.6 * len(RULES)),
-                             squeeze=False)
+                             squeeze=False, layout="constrained")
     for row, rule in enumerate(RULES):
         for ax, mname in zip(axes[row], names, strict=True):
             main = results["mdps"][mname]["main"][rule]
@@ -645,16 +651,24 @@ def _figure(results: dict, out: Path) -> None:
             shown = [v for v in MAIN_VARIANTS if v in main[cols[0][0]][cols[0][1]]]
             width = 0.8 / len(shown)
             for i, variant in enumerate(shown):
-                m = [main[k][pr][variant]["normalized_soft_return"]["mean"] for k, pr in cols]
-                e = [main[k][pr][variant]["normalized_soft_return"]["ci95"] for k, pr in cols]
-                ax.bar(np.arange(len(cols)) + i * width, m, width, yerr=e,
+                cells = [main[k][pr][variant]["normalized_soft_return"] for k, pr in cols]
+                m = np.array([c["mean"] for c in cells])
+                ci = [bootstrap_mean_ci(np.asarray(c["per_seed"])) for c in cells]
+                err = np.array([[mi - lo for mi, (lo, _) in zip(m, ci, strict=True)],
+                                [hi - mi for mi, (_, hi) in zip(m, ci, strict=True)]])
+                ax.bar(np.arange(len(cols)) + i * width, m, width,
+                       yerr=np.maximum(err, 0.0) if n > 1 else None,
                        label=VARIANT_LABELS[variant])
             ax.set_xticks(np.arange(len(cols)) + 0.4 - width / 2)
             ax.set_xticklabels([f"{k[:6]}.\n{pr}" for k, pr in cols])
             ax.set_ylabel("normalised soft return (π* = 1)")
             ax.set_title(f"{mname}, {rule} labels")
             ax.axhline(0, color="k", lw=0.5)
+            ax.axhline(1, color="k", lw=0.5, ls=":")
             ax.set_ylim(bottom=max(-1.0, ax.get_ylim()[0]))
-    axes[0][0].legend(fontsize=6)
+    axes[0][0].legend(fontsize=6, title="error bars: 95% bootstrap\nCI of the mean" if n > 1
+                      else None, title_fontsize=6)
+    fig.suptitle(f"Table 5.2, tabular PPL: preset {results['preset']}, {n_seeds(n)}",
+                 fontsize=11)
     save_figure(fig, out / "table5_2_tabular.png")
     plt.close(fig)

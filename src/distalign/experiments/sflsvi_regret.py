@@ -51,6 +51,7 @@ import numpy as np
 from distalign.envs.finite import features_for, make_mdp, optimal_values
 from distalign.errors import require
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
+from distalign.experiments.figures import band_legend_entry, kilo_ticks, mean_band, n_seeds, pyplot
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 from distalign.lsvi.config import LSVIConfig, theory_bonus
 from distalign.lsvi.runner import run_learner
@@ -438,34 +439,42 @@ def _table(results: dict) -> str:
 
 
 def _figures(results, res, report_cells, cells, mdps, K, out: Path) -> None:
-    import matplotlib
+    """regret_curves.png and bonus_sweep.png.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    Regret curves: mean over the report seeds with a bootstrap interval of that mean. Regret
+    is >= 0 and the axes are log-log, so mean +- sd vanished below the axis for the
+    high-variance methods, the very ones whose spread matters. Both titles carry the preset
+    and how many seeds of which split (report vs tuning) each figure shows."""
+    plt = pyplot()
     names = list(mdps)
-    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.5), squeeze=False)
+    preset, n_rep = results["preset"], len(results["report_seeds"])
+    n_tune = len(results["tune_seeds"])
+    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.5), squeeze=False,
+                             layout="constrained")
     k = np.arange(1, K + 1)
     for ax, mname in zip(axes[0], names, strict=True):
         for label, cell in results["mdps"][mname]["selected"].items():
             key = report_cells[(mname, label, "selected")][3]
             cum = np.cumsum(res[key]["regret"], axis=1)
-            m, sd = cum.mean(0), cum.std(0)
             ls = "--" if label in ("lsvi-ucb", "sf-lsvi-pooled") else "-"
-            ax.plot(k, m, ls, label=f"{LABELS[label]} ({_fmt_point(cell)})")
-            ax.fill_between(k, m - sd, m + sd, alpha=0.15)
+            mean_band(ax, k, cum, label=f"{LABELS[label]} ({_fmt_point(cell)})", ls=ls)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        kilo_ticks(ax, "x")
         ax.set_xlabel("episode k")
         ax.set_ylabel("cumulative regret")
         ax.set_title(mname)
+        if n_rep > 1:
+            band_legend_entry(ax)
         ax.legend(fontsize=6)
-    fig.suptitle("Exact cumulative regret on the report seeds, bonus selected on the tuning "
-                 "seeds (mean ± sd)")
+    fig.suptitle(f"Exact cumulative regret, preset {preset}: mean over "
+                 f"{n_seeds(n_rep, 'report seed')}, bonus selected on "
+                 f"{n_seeds(n_tune, 'tuning seed')}", fontsize=10)
     save_figure(fig, out / "regret_curves.png")
     plt.close(fig)
 
-    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.2), squeeze=False,
+                             layout="constrained")
     for ax, mname in zip(axes[0], names, strict=True):
         for label in ("sf-lsvi", "sf-lsvi-pooled", "ucbvi-hoeffding", "ucbvi-bernstein"):
             sweep = results["mdps"][mname]["sweep"][label]
@@ -481,5 +490,7 @@ def _figures(results, res, report_cells, cells, mdps, K, out: Path) -> None:
         ax.set_ylabel(f"Reg(K={K}), tuning seeds")
         ax.set_title(mname)
         ax.legend(fontsize=6)
+    fig.suptitle(f"Bonus sweep, preset {preset}: Reg(K) mean over "
+                 f"{n_seeds(n_tune, 'tuning seed')}", fontsize=10)
     save_figure(fig, out / "bonus_sweep.png")
     plt.close(fig)
