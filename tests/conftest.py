@@ -1,4 +1,4 @@
-"""Suite-wide settings.
+"""Suite-wide settings and fixtures.
 
 Under pytest-xdist (``-n N``) each worker is one process on one of the machine's cores, so
 each keeps torch to one intra-op thread: N workers with the default thread count each would
@@ -8,7 +8,18 @@ from __future__ import annotations
 
 import os
 
+import pytest
 import torch
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
+
+
+@pytest.fixture
+def single_thread():
+    """One intra-op thread for the test, restored after it: the nets of these tests are
+    small, and extra threads only contend on a busy 2-core machine (10x slower)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

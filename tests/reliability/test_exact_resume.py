@@ -25,17 +25,10 @@ from distalign.distributional.trainer import _restore_loop, train
 from distalign.envs.nchain import NChainSpec, NChainVectorEnv
 from distalign.errors import UserError
 
+pytestmark = pytest.mark.usefixtures("single_thread")  # small nets
+
 SMALL = dict(n_quantiles=8, hidden=(16,), batch_size=16, start_steps=50, lr=1e-3,
              eps_decay_steps=150, target_update_interval=20, update_interval=2)
-
-
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """Small nets: extra intra-op threads only contend on a busy 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _same_logs(a, b) -> None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from distalign.experiments import ppl_tabular as ch5
 from distalign.experiments import sflsvi_regret as ch4
@@ -22,14 +21,6 @@ from distalign.preference.tabular import TabularConfig, train_tabular
 
 CH4_MDP = {"name": "random", "H": 4, "kwargs": {"S": 4, "A": 2}}
 CH5_MDP = {"kind": "random", "S": 6, "A": 3, "gamma": 0.9}
-
-
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.mark.parametrize("algo", ["sf-lsvi", "ucbvi-bernstein"])

@@ -20,14 +20,6 @@ TINY = dict(n_quantiles=8, batch_size=4, start_steps=30, lr=1e-3, eps_decay_step
             target_update_interval=20, memory_size=200, eps_eval=0.3)
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _check(env_id: str, steps: int, seeds: list[int], r: int) -> None:
     cfg = AgentConfig(algo="qrdqn", **TINY)
     kw = dict(progress=False, eval_interval=steps, eval_episodes=1)

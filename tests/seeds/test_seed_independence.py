@@ -30,14 +30,6 @@ SMALL = dict(n_quantiles=8, hidden=(16,), batch_size=16, start_steps=50, lr=1e-3
 STEPS = 300
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _assert_run_equals_alone(batch_agent, batch_log, r: int, agent, log) -> None:
     np.testing.assert_array_equal(batch_log.actions[:, r], log.actions[:, 0])
     if log.states is not None:
