@@ -285,6 +285,62 @@ def test_terminal_on_life_loss_keeps_the_game_going() -> None:
         make_atari_vector("Breakout", "noops", [0], backend="ale", terminal_on_life_loss=True)
 
 
+@needs_env
+@pytest.mark.parametrize("protocol", ["noops", "sticky"])
+def test_training_log_holds_whole_games_in_raw_points(protocol) -> None:
+    """Learning sees clipped rewards and, under no-ops, a terminal at each life lost; the
+    training log holds one raw score per game, as DQN-Zoo and Dopamine report. Checked by
+    replaying the logged actions on an evaluation env (raw rewards, whole games): same seed
+    and actions give the same game."""
+    from distalign.distributional.config import AgentConfig
+    from distalign.distributional.trainer import train
+
+    steps, cap = 900, 2400  # the frame cap (600 agent steps) ends each game if lives do not
+    cfg = AgentConfig(n_quantiles=8, hidden=(16,), batch_size=8, start_steps=steps,
+                      torso="auto")
+    _, log = train([cfg], f"atari:SpaceInvaders:{protocol}", [3], steps,
+                   [{"max_frames": cap}], progress=False)
+    env = make_atari("SpaceInvaders", protocol, seed=3, mode="eval", max_frames=cap)
+    env.reset()
+    games, score, clipped, lives_lost = [], 0.0, [0.0], 0
+    for t, a in enumerate(log.actions[:, 0], start=1):
+        lives = _ale(env).lives()
+        _, reward, terminated, truncated, _ = env.step(int(a))
+        score += reward
+        clipped[-1] += np.sign(reward)
+        lives_lost += 0 < _ale(env).lives() < lives
+        if terminated or truncated:
+            games.append((t, score))
+            score = 0.0
+            clipped.append(0.0)
+            env.reset()
+    assert len(games) >= 1 and lives_lost >= 2
+    assert log.episodes[0] == games
+    assert games[0][1] > clipped[0]  # raw points: invaders pay 5-30 each
+
+
+@needs_env
+def test_both_backends_report_the_same_game_scores() -> None:
+    kw = dict(repeat_action_probability=0.0, max_frames=160)
+    sync = make_atari_vector("SpaceInvaders", "sticky", [0, 1], **kw)
+    ale = make_atari_vector("SpaceInvaders", "sticky", [0, 1], backend="ale", **kw)
+    sync.reset()
+    ale.reset()
+    actions = np.random.default_rng(2).integers(6, size=(40, 2))
+    from distalign.envs.make import game_scores
+
+    for t in range(40):
+        *_, r_s, te_s, tr_s, i_s = sync.step(actions[t])
+        *_, r_a, te_a, tr_a, i_a = ale.step(actions[t])
+        assert np.array_equal(r_s, r_a) and set(np.unique(r_a)) <= {-1.0, 0.0, 1.0}
+        ended = te_s | tr_s
+        assert game_scores(ended, i_s) == game_scores(ended, i_a)
+        assert set(game_scores(ended, i_s)) == set(np.flatnonzero(ended))
+    assert tr_s.all()  # the cap ended both games at the last step
+    sync.close()
+    ale.close()
+
+
 # ---------------------------------------------------------------------------------------------
 # vector environments
 # ---------------------------------------------------------------------------------------------

@@ -18,7 +18,12 @@ import torch
 from distalign import integrity
 from distalign.distributional.agent import QuantileAgent, memory_estimate
 from distalign.distributional.config import AgentConfig
-from distalign.envs.make import final_observations, make_run_envs
+from distalign.envs.make import (
+    final_observations,
+    game_scores,
+    make_run_envs,
+    reports_game_scores,
+)
 from distalign.errors import require
 from distalign.progress import Progress
 from distalign.validation import MAX_SEED, check_memory, check_seeds, is_int
@@ -30,7 +35,9 @@ class TrainLog:
 
     actions: np.ndarray  # (steps, R) int16: behaviour action at each agent step
     states: np.ndarray | None  # (steps, R) int16 state index (discrete observations only)
-    episodes: list[list[tuple[int, float]]]  # per run: (step at episode end, return)
+    # per run: (step at episode end, return); for Atari (``make.reports_game_scores``) each
+    # whole game's raw score, not the clipped per-life returns learning sees
+    episodes: list[list[tuple[int, float]]]
     losses: list[tuple[int, float]] = field(default_factory=list)  # (step, mean loss)
     evals: list[tuple[int, list[float]]] = field(default_factory=list)  # (step, per-run mean)
     seconds: float = 0.0
@@ -250,6 +257,7 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
     if obs is None:  # a fresh episode
         obs, _ = env.reset(seed=_reset_seeds(env, seeds, agent.t))
     start = time.perf_counter() - log.seconds
+    by_game = reports_game_scores(env_id)
     bar = Progress(steps, label, enabled=progress, done=agent.t)
     while agent.t < steps:
         k = agent.t
@@ -264,8 +272,12 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
             loss_acc += agent.last_loss
             loss_n += 1
         ep_ret += rew
+        games = game_scores(ended, info) if by_game else None
         for i in np.flatnonzero(ended):
-            log.episodes[i].append((agent.t, float(ep_ret[i])))
+            if games is None:
+                log.episodes[i].append((agent.t, float(ep_ret[i])))
+            elif i in games:
+                log.episodes[i].append((agent.t, games[i]))
             ep_ret[i] = 0.0
         obs = next_obs
         t = agent.t

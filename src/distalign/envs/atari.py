@@ -217,6 +217,37 @@ class _SeedOnFirstReset(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
+#: ``info`` key of a training step that ends a whole game: the game's raw score (unclipped,
+#: every life). Training returns are reported as DQN-Zoo and Dopamine report them -- per
+#: game, in game points -- while learning sees clipped rewards and, under ``noops``, a
+#: terminal at every life lost. With same-step autoreset the key sits in
+#: ``info["final_info"]`` (mask ``info["final_info"]["_game_score"]``).
+GAME_SCORE = "game_score"
+
+
+class _GameScore(gym.Wrapper):
+    """Sum the raw reward over a whole game; put it in ``info[GAME_SCORE]`` at its last step.
+
+    Sits below the life-loss and clipping wrappers, so a life lost (which does not reset the
+    emulator) continues the sum, and the frame cap's truncation ends the game as it ends the
+    episode."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._score = 0.0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._score = 0.0
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._score += float(reward)
+        if terminated or truncated:
+            info = {**info, GAME_SCORE: self._score}
+        return obs, reward, terminated, truncated, info
+
+
 class _LifeLossTerminal(gym.Wrapper):
     """``terminated=True`` when a life is lost, the game going on (DQN-Zoo's zero discount).
 
@@ -267,7 +298,8 @@ def _require_opencv() -> None:
 
 
 def _build(rom: str, proto: AtariProtocol, mode: str) -> gym.Env:
-    """AtariEnv -> AtariPreprocessing -> FrameStackObservation [-> life loss] [-> sign]."""
+    """AtariEnv -> AtariPreprocessing -> FrameStackObservation [-> game score -> life loss
+    -> sign] (the bracket in ``mode="train"`` only)."""
     from ale_py.env import AtariEnv
     from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation, TransformReward
 
@@ -286,6 +318,8 @@ def _build(rom: str, proto: AtariProtocol, mode: str) -> gym.Env:
         grayscale_obs=True, grayscale_newaxis=False, scale_obs=False,
     )
     env = FrameStackObservation(env, proto.frame_stack, padding_type="zero")
+    if mode == "train":
+        env = _GameScore(env)
     if mode == "train" and proto.terminal_on_life_loss:
         env = _LifeLossTerminal(env)
     if mode == "train" and proto.clip_rewards:
@@ -322,11 +356,17 @@ class _AleVectorAdapter(gym.vector.VectorWrapper):
     Seeds sub-env r with ``seeds[r]`` at the first reset given no seed, accepts a list of
     seeds, casts actions to int64 and rewards to float64 (the C++ side returns int32), and
     adds the ``info["_final_obs"]`` mask next to the dense ``info["final_obs"]`` array.
+    With ``train=True`` it reports each finished game's raw score as the sync backend does
+    (``info["final_info"][GAME_SCORE]``), so it clips rewards itself (``clip``) where the
+    C++ side would have dropped the raw ones.
     """
 
-    def __init__(self, env: gym.vector.VectorEnv, seeds: Sequence[int]) -> None:
+    def __init__(self, env: gym.vector.VectorEnv, seeds: Sequence[int], train: bool = False,
+                 clip: bool = False) -> None:
         super().__init__(env)
         self._first_seeds: np.ndarray | None = np.asarray(seeds, dtype=np.int64)
+        self._train, self._clip = train, clip
+        self._scores = np.zeros(len(seeds))
 
     def reset(self, *, seed: int | Sequence[int] | None = None,
               options: dict[str, Any] | None = None):
@@ -337,14 +377,26 @@ class _AleVectorAdapter(gym.vector.VectorWrapper):
         else:
             seed = int(seed)
         self._first_seeds = None
+        self._scores[:] = 0.0
         return self.env.reset(seed=seed, options=options)
 
     def step(self, actions: Any):
         obs, rewards, terminated, truncated, info = self.env.step(
             np.asarray(actions, dtype=np.int64))
+        rewards = np.asarray(rewards, dtype=np.float64)
+        ended = np.logical_or(terminated, truncated)
         if "final_obs" in info:
-            info["_final_obs"] = np.logical_or(terminated, truncated)
-        return obs, np.asarray(rewards, dtype=np.float64), terminated, truncated, info
+            info["_final_obs"] = ended
+        if self._train:
+            self._scores += rewards
+            if ended.any():
+                info["final_info"] = {GAME_SCORE: np.where(ended, self._scores, 0.0),
+                                      f"_{GAME_SCORE}": ended.copy()}
+                info["_final_info"] = ended.copy()
+                self._scores[ended] = 0.0
+            if self._clip:
+                rewards = np.sign(rewards)
+        return obs, rewards, terminated, truncated, info
 
 
 def _ale_vector(rom: str, proto: AtariProtocol, seeds: list[int], mode: str
@@ -365,9 +417,10 @@ def _ale_vector(rom: str, proto: AtariProtocol, seeds: list[int], mode: str
         img_height=proto.screen_size, img_width=proto.screen_size, grayscale=True,
         stack_num=proto.frame_stack, frameskip=proto.frame_skip, maxpool=True,
         noop_max=proto.noop_max, episodic_life=False, life_loss_info=False,
-        reward_clipping=mode == "train" and proto.clip_rewards, use_fire_reset=False,
+        reward_clipping=False, use_fire_reset=False,
     )
-    return _AleVectorAdapter(env, seeds)
+    train = mode == "train"
+    return _AleVectorAdapter(env, seeds, train=train, clip=train and proto.clip_rewards)
 
 
 def make_atari_vector(game: str, protocol: str | AtariProtocol, seeds: Sequence[int],
@@ -378,7 +431,8 @@ def make_atari_vector(game: str, protocol: str | AtariProtocol, seeds: Sequence[
 
     A step that ends an episode returns the reset observation and keeps the true last one in
     ``info["final_obs"]`` (mask ``info["_final_obs"]``), as ``make.final_observations``
-    expects.
+    expects. In ``mode="train"`` a step that ends a whole game also reports its raw score in
+    ``info["final_info"][GAME_SCORE]`` (``make.game_scores``); a life lost does not.
 
     ``backend="sync"`` (default): ``gymnasium.vector.SyncVectorEnv`` of :func:`make_atari`
     environments. ``backend="ale"``: ale-py's threaded C++ ``AtariVectorEnv`` with the same
@@ -392,8 +446,8 @@ def make_atari_vector(game: str, protocol: str | AtariProtocol, seeds: Sequence[
     * the frame cap counts frames after the no-op start (like DQN-Zoo) where the ALE setting
       of the sync backend also counts the <= 30 no-op frames;
     * ``final_obs`` is a dense array, filled only where ``_final_obs`` is True; ``info`` has
-      ale-py's per-env arrays (``lives``, ``episode_frame_number``, ...) and no
-      ``final_info``;
+      ale-py's per-env arrays (``lives``, ``episode_frame_number``, ...), and its
+      ``final_info`` holds only the game score;
     * ``terminal_on_life_loss`` is refused: with ``life_loss_info`` ale-py leaves
       ``final_obs`` stale on the step a life is lost.
 

@@ -220,6 +220,25 @@ def _require_box2d() -> None:
         raise UserError("LunarLander needs Box2D: pip install 'distalign[box2d]'") from None
 
 
+def reports_game_scores(env_id: str) -> bool:
+    """Whether ``env_id``'s training envs report whole-game scores (``game_scores``): Atari,
+    whose learning rewards are clipped and whose no-ops episodes end at every life lost. For
+    every other name a training episode's summed reward is its score."""
+    return env_id.startswith("atari:")
+
+
+def game_scores(ended: np.ndarray, info: dict) -> dict[int, float]:
+    """Sub-env -> raw score of the game that ended this step (Atari training envs): only
+    ``ended`` sub-envs whose whole game ended, not those that lost a life."""
+    from distalign.envs.atari import GAME_SCORE
+
+    final = info.get("final_info", {})
+    if GAME_SCORE not in final:
+        return {}
+    mask = final[f"_{GAME_SCORE}"]
+    return {int(r): float(final[GAME_SCORE][r]) for r in np.flatnonzero(ended) if mask[r]}
+
+
 def final_observations(obs: np.ndarray, ended: np.ndarray, info: dict) -> np.ndarray:
     """The observation each sub-env actually reached this step (the bootstrap state)."""
     if not ended.any():
