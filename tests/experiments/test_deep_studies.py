@@ -23,6 +23,15 @@ def test_lunarlander_smoke_writes_the_contract(tmp_path):
     assert np.isclose(cell["best_mean"], ev.max(axis=0).mean())
     assert np.isclose(cell["final_mean"], ev[-1].mean())
     assert "best" in res["table_md"] and "final" in res["table_md"]
+    # the ordering is by mean, each gap a Welch interval around the difference of means
+    gaps = res["ordering"]["LunarLander-v3"]["final"]
+    finals = {a: np.mean(res["cells"][f"LunarLander-v3/{a}"]["final"]) for a in ("pqr", "qrdqn")}
+    (gap,) = gaps
+    assert finals[gap["above"]] >= finals[gap["below"]]
+    assert np.isclose(gap["difference"], finals[gap["above"]] - finals[gap["below"]])
+    assert gap["low"] <= gap["difference"] <= gap["high"]
+    assert gap["resolved"] == (gap["low"] > 0)
+    assert "95 % intervals and ordering" in res["table_md"]
 
 
 def _by_step(out, algo):

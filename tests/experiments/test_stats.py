@@ -297,3 +297,25 @@ def test_raw_score_table_errors(args, match: str) -> None:
 def test_raw_score_table_bad_label(label) -> None:
     with pytest.raises(UserError, match="statistic_label"):
         raw_score_table({"A": {"G": 1.0}}, {}, statistic_label=label)
+
+
+def test_welch_difference_is_scipys_welch_interval():
+    """Against scipy's own Welch t-test interval (an independent implementation)."""
+    from scipy import stats as sps
+
+    from distalign.experiments.stats import t_interval, welch_difference
+
+    rng = np.random.default_rng(4)
+    for n_a, n_b, scale in [(5, 5, 1.0), (3, 7, 10.0), (10, 4, 0.1)]:
+        a = rng.normal(1.0, scale, n_a)
+        b = rng.normal(0.0, 3 * scale, n_b)
+        d, lo, hi = welch_difference(a, b)
+        ci = sps.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+        assert np.isclose(d, a.mean() - b.mean())
+        assert np.isclose(lo, ci.low) and np.isclose(hi, ci.high)
+        m, h = t_interval(a)
+        one = sps.ttest_1samp(a, 0.0).confidence_interval(0.95)
+        assert np.isclose(m - h, one.low) and np.isclose(m + h, one.high)
+    # too few runs or no spread: the point, not a made-up interval
+    assert welch_difference(np.array([2.0]), np.array([1.0, 3.0])) == (0.0, 0.0, 0.0)
+    assert welch_difference(np.array([2.0, 2.0]), np.array([1.0, 1.0])) == (1.0, 1.0, 1.0)

@@ -51,9 +51,10 @@ STUDY_PRESETS = {
         "quick": {"envs": ["LunarLander-v3"], "algos": ["pqr", "pdltv", "dltv", "qrdqn"],
                   "seeds": 3, "steps": 60_000, "eval_every": 10_000, "eval_episodes": 5,
                   "agent_preset": "lunarlander", "agent": {}},
-        # The text gives no LunarLander training length; 500k steps is our choice.
+        # The text gives no LunarLander training length; 500k steps is our choice. 5 seeds,
+        # so that each ordering of the four comes with a usable 95 % interval.
         "paper": {"envs": ["LunarLander-v3"], "algos": ["pqr", "pdltv", "dltv", "qrdqn"],
-                  "seeds": 3, "steps": 500_000, "eval_every": 10_000, "eval_episodes": 10,
+                  "seeds": 5, "steps": 500_000, "eval_every": 10_000, "eval_episodes": 10,
                   "agent_preset": "lunarlander", "agent": {}},
     },
     "minatar": {
@@ -213,6 +214,8 @@ def run_deep(study: str, preset: str, out: Path, quiet: bool = False, workers: i
     table = _table(results, cells, p["algos"])
     if study in ("atari", "pong-schedules"):
         table += "\n" + _atari_summary(results, cells, p, seeds)
+    else:
+        table += "\n" + _intervals(results, cells, p["algos"])
     results["table_md"] = table
     write_text(out / "table.md", table)
     _curves(results, cells, p["algos"], out, study,
@@ -235,6 +238,42 @@ def _table(results: dict, cells: list[str], algos: list[str]) -> str:
                          f"{c['best_mean']:.1f} ± {c['best_std']:.1f}")
         lines.append(f"| {env_id} | " + " | ".join(parts) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _intervals(results: dict, cells: list[str], algos: list[str]) -> str:
+    """95 % Student-t intervals of each algorithm's mean over seeds, and the ordering by mean
+    with each adjacent gap's 95 % Welch interval; a gap is *resolved* when its interval
+    excludes 0. Written into ``results`` as ``ordering``. The seeds of two algorithms are
+    separate runs, hence Welch (unpaired) rather than a paired interval."""
+    from distalign.experiments.stats import t_interval, welch_difference
+
+    lines = ["## 95 % intervals and ordering", "",
+             "Mean over seeds [95 % Student-t interval]; the ordering is by mean, and each "
+             "gap carries its 95 % Welch interval (resolved when it excludes 0).", ""]
+    results["ordering"] = {}
+    for stat in ("final", "best"):
+        lines += [f"**{stat}**", "", "| environment | " + " | ".join(
+            LABELS.get(a, a) for a in algos) + " | ordering |", "|---|" + "---|" * len(algos)
+            + "---|"]
+        for env_id in cells:
+            runs = {a: np.asarray(results["cells"][f"{env_id}/{a}"][stat]) for a in algos}
+            parts = []
+            for a in algos:
+                m, h = t_interval(runs[a])
+                parts.append(f"{m:.1f} [{m - h:.1f}, {m + h:.1f}]")
+            order = sorted(algos, key=lambda a: -float(runs[a].mean()))
+            gaps, text = [], LABELS.get(order[0], order[0])
+            for hi, lo in zip(order, order[1:], strict=False):
+                d, low, high = welch_difference(runs[hi], runs[lo])
+                resolved = low > 0
+                gaps.append({"above": hi, "below": lo, "difference": d, "low": low,
+                             "high": high, "resolved": bool(resolved)})
+                text += (f" {'>' if resolved else '≈'} {LABELS.get(lo, lo)} "
+                         f"(Δ {d:.1f} [{low:.1f}, {high:.1f}])")
+            results["ordering"].setdefault(env_id, {})[stat] = gaps
+            lines.append(f"| {env_id} | " + " | ".join(parts) + f" | {text} |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def _atari_summary(results: dict, cells: list[str], p: dict, seeds: list[int]) -> str:

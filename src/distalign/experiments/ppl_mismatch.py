@@ -39,8 +39,8 @@ from distalign.experiments.ppl_tabular import (
     VARIANT_LABELS,
     VARIANTS,
     cell_job,
-    t_interval,
 )
+from distalign.experiments.stats import t_interval
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 from distalign.preference.tabular import TabularConfig
 

@@ -47,7 +47,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from distalign.envs.finite import (
     DiscountedMDP,
@@ -67,6 +66,7 @@ from distalign.envs.mismatch import (
 from distalign.errors import require
 from distalign.experiments.common import Job, check_preset, default_workers, run_jobs
 from distalign.experiments.figures import bootstrap_mean_ci, n_seeds, pyplot
+from distalign.experiments.stats import t_interval
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 from distalign.preference.tabular import StackedData, TabularConfig, mismatch_rate, train_tabular
 
@@ -406,15 +406,6 @@ def cell_job(mdp_spec: dict, kind: str | dict, pairing: str, method: str, cfg: d
                         seed=[hash_key(mdp_spec, kind, pairing, method, s) for s in seeds])
     return {**evaluate(mdp, gt, pis),
             "mismatch": np.array([dataset_mismatch(gt, seg, label_rule) for seg in per_seed])}
-
-
-def t_interval(x: np.ndarray) -> tuple[float, float]:
-    """(mean, half-width of the 95 % Student-t interval of the mean) over seeds: the tables'
-    "mean ± ci95"; a single seed has no interval (0)."""
-    if x.size < 2:
-        return float(x.mean()), 0.0
-    return float(x.mean()), float(stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1)
-                                  / np.sqrt(x.size))
 
 
 def _cell(r: dict[str, np.ndarray]) -> dict:

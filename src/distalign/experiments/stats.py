@@ -3,7 +3,9 @@
 :func:`aggregate_metrics` reports mean, median, interquartile mean and optimality gap with
 stratified-bootstrap intervals (Agarwal et al. 2021) through their library rliable, rather
 than Table 3.2's bare point estimates; :func:`human_normalized` and :func:`raw_score_table`
-prepare and print the scores. rliable is optional (``pip install 'distalign[atari]'``) and
+prepare and print the scores. For a handful of seeds per cell (LunarLander, MinAtar, the
+tabular studies), :func:`t_interval` and :func:`welch_difference` give Student-t intervals of
+a mean and of a difference of means. rliable is optional (``pip install 'distalign[atari]'``) and
 needs ``arch<8`` and ``pandas<3``; a failing import is one UserError naming that fix.
 Why and how: docs/algorithms/distributional.md#evaluation-and-aggregate-scores.
 """
@@ -395,3 +397,36 @@ __all__ = [
     "human_normalized",
     "raw_score_table",
 ]
+
+
+def t_interval(x: np.ndarray) -> tuple[float, float]:
+    """(mean, half-width of the 95 % Student-t interval of the mean) over seeds: the tables'
+    "mean ± ci95"; a single seed has no interval (0)."""
+    from scipy import stats
+
+    x = np.asarray(x, dtype=np.float64)
+    if x.size < 2:
+        return float(x.mean()), 0.0
+    return float(x.mean()), float(stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1)
+                                  / np.sqrt(x.size))
+
+
+def welch_difference(a: np.ndarray, b: np.ndarray, level: float = 0.95
+                     ) -> tuple[float, float, float]:
+    """(mean(a) - mean(b), low, high): the Welch interval of a difference of means of
+    independent runs (unequal variances, Welch-Satterthwaite degrees of freedom). Why Welch:
+    each algorithm's seeds are separate runs, and their spreads differ by algorithm. With
+    fewer than two runs on a side, or no spread on either, the interval is the point."""
+    from scipy import stats
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    d = float(a.mean() - b.mean())
+    if a.size < 2 or b.size < 2:
+        return d, d, d
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    se = math.sqrt(va + vb)
+    if se == 0.0:
+        return d, d, d
+    dof = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
+    h = float(stats.t.ppf((1 + level) / 2, dof) * se)
+    return d, d - h, d + h
