@@ -51,6 +51,27 @@ def test_outputs_follow_the_contract(smoke):
     assert "LEFT in s1-s3 (primary)" in table and "episodes ending in s0" in table
 
 
+def test_claimed_ordering_is_tested_pair_by_pair(smoke):
+    """Each claimed difference is the two cells' mean difference with a Welch interval
+    (recomputed from the per-run counts by scipy), and the verdict follows the interval."""
+    from scipy import stats as sps
+
+    out, res = smoke
+    comps = res["comparisons"][PRIMARY]
+    assert set(comps) == {"pqr-qrdqn", "pdltv-qrdqn", "qrdqn-dltv", "pqr-pdltv"}
+    for pair, row in comps.items():
+        a, b = pair.split("-")
+        for col, v in row.items():
+            x, y = (np.array(res["algorithms"][k]["settings"][col]["counts"][PRIMARY]
+                             ["per_run"], dtype=float) for k in (a, b))
+            assert v["difference"] == pytest.approx(x.mean() - y.mean())
+            if x.std() + y.std() > 0:
+                ci = sps.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+                assert (v["low"], v["high"]) == pytest.approx((ci.low, ci.high))
+            assert v["verdict"] == (">" if v["low"] > 0 else "<" if v["high"] < 0 else "≈")
+    assert "The chapter's ordering on count A" in (out / "table.md").read_text()
+
+
 def test_dltv_is_one_sided_and_pqr_is_not(smoke):
     """The chapter's mechanism, which a wrong criterion breaks: DLTV's variance bonus pulls it
     to the high-variance right end (few LEFT actions in s1-s3), PQR's randomised criterion

@@ -305,6 +305,42 @@ def _count_table(results: dict, algos, cols: list[str], key: str, oracle: int) -
     return lines
 
 
+#: The ordering Table 3.1 shows (PQR ≈ p-DLTV > QR-DQN > DLTV; §3.3.1) as pairwise differences.
+CLAIMED = (("pqr", "qrdqn"), ("pdltv", "qrdqn"), ("qrdqn", "dltv"), ("pqr", "pdltv"))
+
+
+def compare(results: dict, algos, cols: list[str], key: str) -> dict:
+    """The claimed pairwise differences of count ``key`` per setting: mean difference and its
+    95 % Welch interval over the two algorithms' replicates (independent runs by default;
+    under ``paired`` replicates this is conservative), and the verdict: ``>`` or ``<`` where
+    the interval excludes 0, ``≈`` where it does not."""
+    from distalign.experiments.stats import welch_difference
+
+    out = {}
+    for a, b in CLAIMED:
+        if a not in algos or b not in algos:
+            continue
+        row = {}
+        for c in cols:
+            runs = [np.asarray(results["algorithms"][x]["settings"][c]["counts"][key]
+                               ["per_run"], dtype=np.float64) for x in (a, b)]
+            d, lo, hi = welch_difference(*runs)
+            row[c] = {"difference": d, "low": lo, "high": hi,
+                      "verdict": ">" if lo > 0 else "<" if hi < 0 else "≈"}
+        out[f"{a}-{b}"] = row
+    return out
+
+
+def _compare_table(comparisons: dict, cols: list[str]) -> list[str]:
+    lines = ["| difference | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for pair, row in comparisons.items():
+        a, b = pair.split("-")
+        cells = [f"{v['difference']:+.0f} [{v['low']:+.0f}, {v['high']:+.0f}] {v['verdict']}"
+                 for v in (row[c] for c in cols)]
+        lines.append(f"| {LABELS.get(a, a)} − {LABELS.get(b, b)} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _table(results: dict, algos, settings, cfg: AgentConfig) -> str:
     cols = [setting_key(s) for s in settings]
     n = results["n_replicates"]
@@ -317,6 +353,15 @@ def _table(results: dict, algos, settings, cfg: AgentConfig) -> str:
         tag = " (primary)" if key == PRIMARY else ""
         lines += [f"**{chr(ord('A') + i)}. {label}{tag}**", ""]
         lines += _count_table(results, algos, cols, key, results["oracle"][key]) + [""]
+    results["comparisons"] = {k: compare(results, algos, cols, k) for k in (PRIMARY, "left_all")}
+    if n > 1 and any(results["comparisons"].values()):
+        for key in (PRIMARY, "left_all"):
+            tag = chr(ord("A") + list(COUNTS).index(key))
+            lines += [f"The chapter's ordering on count {tag}: mean difference [95 % Welch "
+                      "interval, per cell, not corrected for the number of cells]; > or < "
+                      "where the interval excludes 0, ≈ where it does not (the text claims "
+                      "PQR ≈ p-DLTV > QR-DQN > DLTV):", ""]
+            lines += _compare_table(results["comparisons"][key], cols) + [""]
     reported = [REPORTED_TABLE_3_1.get(a) for a in algos]
     if all(r is not None for r in reported) and len(settings) == 8:
         lines += ["Reported in the dissertation (Table 3.1; its count is C's), for comparison:",
