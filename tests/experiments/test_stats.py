@@ -300,7 +300,8 @@ def test_raw_score_table_bad_label(label) -> None:
 
 
 def test_welch_difference_is_scipys_welch_interval():
-    """Against scipy's own Welch t-test interval (an independent implementation)."""
+    """Against the Welch-Satterthwaite interval written out here, and t_interval against
+    scipy's one-sample interval."""
     from scipy import stats as sps
 
     from distalign.experiments.stats import t_interval, welch_difference
@@ -310,9 +311,11 @@ def test_welch_difference_is_scipys_welch_interval():
         a = rng.normal(1.0, scale, n_a)
         b = rng.normal(0.0, 3 * scale, n_b)
         d, lo, hi = welch_difference(a, b)
-        ci = sps.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+        va, vb = a.var(ddof=1) / n_a, b.var(ddof=1) / n_b
+        dof = (va + vb) ** 2 / (va**2 / (n_a - 1) + vb**2 / (n_b - 1))
+        h = sps.t.ppf(0.975, dof) * np.sqrt(va + vb)
         assert np.isclose(d, a.mean() - b.mean())
-        assert np.isclose(lo, ci.low) and np.isclose(hi, ci.high)
+        assert np.isclose(lo, d - h) and np.isclose(hi, d + h)
         m, h = t_interval(a)
         one = sps.ttest_1samp(a, 0.0).confidence_interval(0.95)
         assert np.isclose(m - h, one.low) and np.isclose(m + h, one.high)

@@ -287,6 +287,8 @@ def run_nchain(preset: str, out: Path, quiet: bool = False, workers: int | None 
                 "end_of_run": end_of_run(d["q_means"], s)}
         results["algorithms"][algo] = {
             "settings": per, "seconds": float(sum(cells[algo, s]["seconds"] for s in settings))}
+    cols = [setting_key(s) for s in settings]
+    results["comparisons"] = {k: compare(results, algos, cols, k) for k in (PRIMARY, "left_all")}
     results["fig_3_5"] = _densities(cells, algos, settings, out, preset, len(reps))
     results["table_md"] = _table(results, algos, settings, cfg)
     write_text(out / "table.md", results["table_md"])
@@ -353,7 +355,6 @@ def _table(results: dict, algos, settings, cfg: AgentConfig) -> str:
         tag = " (primary)" if key == PRIMARY else ""
         lines += [f"**{chr(ord('A') + i)}. {label}{tag}**", ""]
         lines += _count_table(results, algos, cols, key, results["oracle"][key]) + [""]
-    results["comparisons"] = {k: compare(results, algos, cols, k) for k in (PRIMARY, "left_all")}
     if n > 1 and any(results["comparisons"].values()):
         for key in (PRIMARY, "left_all"):
             tag = chr(ord("A") + list(COUNTS).index(key))

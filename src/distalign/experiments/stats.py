@@ -389,16 +389,6 @@ def raw_score_table(
     return "\n".join([line(header), rule, *(line(r) for r in rows)]) + "\n"
 
 
-__all__ = [
-    "METRICS",
-    "MISSING",
-    "OPTIMALITY_GAP_THRESHOLD",
-    "aggregate_metrics",
-    "human_normalized",
-    "raw_score_table",
-]
-
-
 def t_interval(x: np.ndarray) -> tuple[float, float]:
     """(mean, half-width of the 95 % Student-t interval of the mean) over seeds: the tables'
     "mean ± ci95"; a single seed has no interval (0)."""
@@ -414,19 +404,28 @@ def t_interval(x: np.ndarray) -> tuple[float, float]:
 def welch_difference(a: np.ndarray, b: np.ndarray, level: float = 0.95
                      ) -> tuple[float, float, float]:
     """(mean(a) - mean(b), low, high): the Welch interval of a difference of means of
-    independent runs (unequal variances, Welch-Satterthwaite degrees of freedom). Why Welch:
-    each algorithm's seeds are separate runs, and their spreads differ by algorithm. With
-    fewer than two runs on a side, or no spread on either, the interval is the point."""
+    independent runs (scipy's Welch t-test: unequal variances, Welch-Satterthwaite degrees of
+    freedom). Why Welch: each algorithm's seeds are separate runs, and their spreads differ by
+    algorithm. With fewer than two runs on a side, or no spread on either, the interval is the
+    point."""
     from scipy import stats
 
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     d = float(a.mean() - b.mean())
-    if a.size < 2 or b.size < 2:
+    if a.size < 2 or b.size < 2 or a.var(ddof=1) + b.var(ddof=1) == 0.0:
         return d, d, d
-    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
-    se = math.sqrt(va + vb)
-    if se == 0.0:
-        return d, d, d
-    dof = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
-    h = float(stats.t.ppf((1 + level) / 2, dof) * se)
-    return d, d - h, d + h
+    ci = stats.ttest_ind(a, b, equal_var=False).confidence_interval(level)
+    return d, float(ci.low), float(ci.high)
+
+
+__all__ = [
+    "METRICS",
+    "MISSING",
+    "OPTIMALITY_GAP_THRESHOLD",
+    "aggregate_metrics",
+    "human_normalized",
+    "raw_score_table",
+    "t_interval",
+    "welch_difference",
+]
+
