@@ -53,6 +53,23 @@ def test_a_finished_train_run_reports_its_checkpoint_progress(train_run, capsys)
     assert "steps/s over its" in out and "to go" not in out  # nothing left to go
 
 
+def test_a_checkpoint_gives_the_rate_of_its_latest_stretch(train_run):
+    (ck,) = run_status(train_run)["checkpoints"]
+    # saved at step 100; the stretch began at the checkpoint of step 50
+    assert ck["since_step"] == 50 and 0 < ck["since_seconds"] < ck["seconds"]
+    assert "over its last 50 steps" in status_mod._progress(ck)
+
+
+def test_the_time_to_go_comes_from_the_latest_rate_when_the_checkpoint_has_one():
+    # 300 steps in 100 s, the last 100 of them in 20 s: 5 steps/s now, 100 steps to go
+    c = {"step": 300, "total": 400, "seconds": 100.0, "since_step": 200, "since_seconds": 80.0}
+    assert status_mod._rate(c) == ("3 steps/s over its 100 s of work, 5 over its last 100 "
+                                   "steps, about 20 s to go")
+    # a checkpoint written before the field existed: the whole run's average
+    old = {"step": 300, "total": 400, "seconds": 100.0}
+    assert status_mod._rate(old) == "3 steps/s over its 100 s of work, about 33 s to go"
+
+
 def test_a_run_whose_process_died_is_reported_stopped_with_how_to_resume(train_run, tmp_path):
     out = tmp_path / "copy"
     out.mkdir()

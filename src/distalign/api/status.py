@@ -108,6 +108,9 @@ def _train_progress(payload: dict) -> dict:
                             "total": int(payload["actions"].shape[0]), "runs": len(runs),
                             "episodes": int(sum(e.shape[0] for e in runs)),
                             "seconds": float(payload["seconds"])}
+    since = payload.get("since")  # (step, seconds) where the latest stretch began
+    if since is not None and since.numel() == 2:
+        info["since_step"], info["since_seconds"] = int(since[0]), float(since[1])
     started = [e[-LAST_EPISODES:, 1].tolist() for e in runs if e.shape[0]]
     recent = [m for m in map(_mean, started) if m is not None]
     if recent:
@@ -224,12 +227,25 @@ def _progress(c: dict) -> str:
         name = "evaluation" if c.get("kind") == TRAIN else "success"
         bits.append(f"last {name} {c['eval']:.3g} at step {c['eval_step']:,}")
     if c.get("seconds", 0) > 0 and c["step"] > 0:
-        rate = f"{c['step'] / c['seconds']:.3g} steps/s over its {_span(c['seconds'])} of work"
-        if "total" in c and c["total"] > c["step"]:
-            # the average so far: warm-up steps without updates make it optimistic
-            rate += f", about {_span((c['total'] - c['step']) * c['seconds'] / c['step'])} to go"
-        bits.append(rate)
+        bits.append(_rate(c))
     return "; ".join(bits)
+
+
+def _rate(c: dict) -> str:
+    """Steps/s over the whole run and, where the checkpoint says where its latest stretch
+    began, over that stretch; the time to go comes from the latest rate when there is one,
+    since the whole run's average carries every earlier pause and slow spell."""
+    per_s = c["step"] / c["seconds"]
+    rate = f"{per_s:.3g} steps/s over its {_span(c['seconds'])} of work"
+    d_step = c["step"] - c.get("since_step", c["step"])
+    d_sec = c["seconds"] - c.get("since_seconds", c["seconds"])
+    if 0 < d_step < c["step"] and d_sec > 0:  # a stretch from step 0 is the whole run
+        per_s = d_step / d_sec
+        rate += f", {per_s:.3g} over its last {d_step:,} steps"
+    if "total" in c and c["total"] > c["step"]:
+        # warm-up steps without updates make a rate that spans them optimistic
+        rate += f", about {_span((c['total'] - c['step']) / per_s)} to go"
+    return rate
 
 
 def format_status(s: dict, now: float | None = None) -> str:

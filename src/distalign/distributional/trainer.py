@@ -258,6 +258,7 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
     if obs is None:  # a fresh episode
         obs, _ = env.reset(seed=_reset_seeds(env, seeds, agent.t))
     start = time.perf_counter() - log.seconds
+    since = (agent.t, log.seconds)  # where the rate of the next checkpoint's window starts
     by_game = reports_game_scores(env_id)
     bar = Progress(steps, label, enabled=progress, done=agent.t)
     # A stop request (SIGINT / SIGTERM, distalign.stopping) is answered at the end of a step
@@ -299,7 +300,9 @@ def train(configs: Sequence[AgentConfig], env_id: str, seeds: Sequence[int], ste
             if saving and (t % checkpoint_interval == 0 or stop):
                 log.seconds = time.perf_counter() - start
                 _save(checkpoint, agent, log, checkpoint_replay, config_hash=config_hash,
-                      loop=_loop_state(env, agent, obs, ep_ret, loss_acc, loss_n))
+                      loop=_loop_state(env, agent, obs, ep_ret, loss_acc, loss_n),
+                      since=since)
+                since = (t, log.seconds)
             if stop:
                 env.close()
                 stopping.stop_now(f"{checkpoint} at step {t:,} of {steps:,}")
@@ -362,7 +365,11 @@ def _restore_loop(path: Path | None, loop: dict | None, env, r: int,
 
 
 def _save(path: Path, agent: QuantileAgent, log: TrainLog, replay: bool = True, *,
-          config_hash: str | None = None, loop: dict | None = None) -> None:
+          config_hash: str | None = None, loop: dict | None = None,
+          since: tuple[int, float] | None = None) -> None:
+    """``since``: the (step, seconds of work) at the previous checkpoint or at the resume, so
+    that ``distalign status`` can give the rate of the latest stretch. The average over the
+    whole run misleads after a slow spell or a pause (SIGSTOP time counts as work)."""
     eps = [torch.tensor(e, dtype=torch.float64).reshape(-1, 2) for e in log.episodes]
     evals = torch.tensor([[s, *v] for s, v in log.evals], dtype=torch.float64)
     payload = {"agent": agent.state_dict(include_replay=replay),
@@ -370,6 +377,8 @@ def _save(path: Path, agent: QuantileAgent, log: TrainLog, replay: bool = True, 
                "states": torch.from_numpy(log.states) if log.states is not None else None,
                "episodes": eps, "losses": torch.tensor(log.losses, dtype=torch.float64),
                "seconds": torch.tensor(log.seconds)}
+    if since is not None:
+        payload["since"] = torch.tensor(since, dtype=torch.float64)
     if loop is not None:
         payload["loop"] = loop
     integrity.save_checked(Path(path), payload, CHECKPOINT_KIND, config_hash)
