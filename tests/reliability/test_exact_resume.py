@@ -139,7 +139,9 @@ def test_envs_without_saved_state_keep_the_fresh_episode_resume(tmp_path):
 
 # ------------------------------------------------------------------ a real SIGKILL of the CLI
 
-CLI_ARGS = ["train", "--algo", "pqr", "--env", "nchain", "--steps", "200",
+# 950 steps after the first checkpoint (about a second): the kill must land before the end,
+# on a loaded machine too
+CLI_ARGS = ["train", "--algo", "pqr", "--env", "nchain", "--steps", "1000",
             "--checkpoint-interval", "50", "--eval-interval", "100", "--eval-episodes", "1",
             "--quiet", "--n-quantiles", "8", "--hidden", "16", "--batch-size", "16",
             "--start-steps", "50", "--update-interval", "2", "--lr", "1e-3"]

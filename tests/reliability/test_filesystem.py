@@ -488,7 +488,8 @@ def test_overwrite_removes_a_sweeps_trials_and_refuses_a_running_one(tmp_path, c
 
 def test_a_killed_checkpointed_train_resumes_in_its_directory(tmp_path, capsys):
     out = tmp_path / "run"
-    argv = [*TRAIN[:6], "600", *TINY, "--checkpoint-interval", "100", "--out", str(out)]
+    # 1,900 steps after the first checkpoint: the kill lands before the end under load too
+    argv = [*TRAIN[:6], "2000", *TINY, "--checkpoint-interval", "100", "--out", str(out)]
     proc = subprocess.Popen([sys.executable, "-m", "distalign.cli", *argv],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -501,7 +502,7 @@ def test_a_killed_checkpointed_train_resumes_in_its_directory(tmp_path, capsys):
     assert _run_main(argv, capsys)[0] == 0  # the lock died with the process
     record = json.loads((out / RECORD_NAME).read_text())
     assert record["status"] == "finished" and "checkpoint.pt" in record["files"]
-    assert json.loads((out / "results.json").read_text())["steps"] == 600
+    assert json.loads((out / "results.json").read_text())["steps"] == 2000
 
 
 @pytest.fixture(scope="module")
