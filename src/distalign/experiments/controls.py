@@ -539,6 +539,8 @@ def _curve_panel(ax, c: dict, ref: dict, env_id: str) -> None:
         ax.errorbar([ref["n_timesteps"]], [ref["value"]], yerr=[ref["precision"]], fmt="ks",
                     ms=4, capsize=3, label="DQN (Young & Tian), read off the figure")
     ax.set_title(f"QR-DQN, {env_id}: {c['seeds_done']}/{c['seeds_planned']} seeds", fontsize=9)
-    ax.set_xlabel("frames (agent steps)")
+    # MinAtar has no frame skip (Young & Tian's frames are agent steps); Atari skips 4
+    ax.set_xlabel("agent steps (4 frames each)" if env_id.startswith("atari:")
+                  else "frames (agent steps)")
     kilo_ticks(ax, "x")
     ax.legend(fontsize=6)
