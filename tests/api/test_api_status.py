@@ -144,6 +144,7 @@ def test_an_online_ppl_checkpoint_reports_its_step_queries_and_success(tmp_path)
     assert ck["kind"] == "online PPL checkpoint" and ck["step"] == 500
     assert ck["feedback"] > 0 and ck["eval_step"] == 500 and ck["eval"] in (0.0, 1.0)
     assert ck["total"] == 500 and "step 500 of 500 (100 %)" in format_status(run_status(tmp_path))
+    assert ck["since_step"] == 0  # its only checkpoint: the stretch is the whole run
 
 
 def test_a_pebble_run_reports_its_step_and_success(tmp_path):
@@ -156,6 +157,7 @@ def test_a_pebble_run_reports_its_step_and_success(tmp_path):
     (ck,) = run_status(out)["checkpoints"]
     assert ck["kind"] == "PEBBLE checkpoint" and (ck["step"], ck["total"]) == (500, 500)
     assert ck["eval_step"] == 500 and ck["eval"] in (0.0, 1.0)
+    assert ck["since_step"] == 250 and 0 < ck["since_seconds"] < ck["seconds"]
 
 
 @pytest.mark.parametrize("make", ["missing", "plain"])

@@ -108,9 +108,6 @@ def _train_progress(payload: dict) -> dict:
                             "total": int(payload["actions"].shape[0]), "runs": len(runs),
                             "episodes": int(sum(e.shape[0] for e in runs)),
                             "seconds": float(payload["seconds"])}
-    since = payload.get("since")  # (step, seconds) where the latest stretch began
-    if since is not None and since.numel() == 2:
-        info["since_step"], info["since_seconds"] = int(since[0]), float(since[1])
     started = [e[-LAST_EPISODES:, 1].tolist() for e in runs if e.shape[0]]
     recent = [m for m in map(_mean, started) if m is not None]
     if recent:
@@ -166,6 +163,9 @@ def _checkpoint(path: Path) -> dict | None:
         kind, payload = read_checked(path, (TRAIN, PEBBLE, ONLINE), map_location="cpu")
         info.update(_train_progress(payload) if kind == TRAIN
                     else _preference_progress(path, kind, payload))
+        since = payload.get("since")  # (step, seconds) where the latest stretch began
+        if since is not None and len(since) == 2:
+            info["since_step"], info["since_seconds"] = int(since[0]), float(since[1])
         info["kind"] = kind
     except UserError as e:
         if not path.exists():
@@ -233,7 +233,8 @@ def _progress(c: dict) -> str:
 
 def _rate(c: dict) -> str:
     """Steps/s over the whole run and, where the checkpoint says where its latest stretch
-    began, over that stretch; the time to go comes from the latest rate when there is one,
+    began (``since``, written by every checkpointed loop since status read it), over that
+    stretch; the time to go comes from the latest rate when there is one,
     since the whole run's average carries every earlier pause and slow spell."""
     per_s = c["step"] / c["seconds"]
     rate = f"{per_s:.3g} steps/s over its {_span(c['seconds'])} of work"

@@ -295,6 +295,7 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
         _load(Path(checkpoint), policy, opt, store, bank, st, rng, env, ckpt_hash,
               cfg.total_steps)
     t0 = time.perf_counter() - st["seconds"]
+    since = [st["step"], st["seconds"]]  # where the next checkpoint's stretch began (status)
     std = math.exp(cfg.log_std)
 
     def act(o: np.ndarray, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -357,7 +358,8 @@ def train_online_ppl(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, se
             if checkpoint is not None and (st["step"] % cfg.checkpoint_every == 0
                                            or st["step"] >= cfg.total_steps or stop):
                 _save(Path(checkpoint), policy, opt, store, bank, st, rng, env, cfg.total_steps,
-                      ckpt_hash)
+                      ckpt_hash, since)
+                since = [st["step"], st["seconds"]]
             if stop:
                 stopping.stop_now(f"{checkpoint} at step {st['step']:,} of {cfg.total_steps:,}")
     return {"env_steps": st["step"], "eval_steps": np.array(st["eval_steps"]),
@@ -388,7 +390,7 @@ def run_hash(task: str, cfg: OnlinePPLConfig, teacher: TeacherConfig, seed: int)
 
 def _save(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,
           rng: np.random.Generator, env, total_steps: int,
-          config_hash: str | None = None) -> None:
+          config_hash: str | None = None, since: list | None = None) -> None:
     """Everything the loop needs to continue bit-for-bit, as tensors and plain Python values
     (loadable with ``weights_only=True``), with the run's config hash and a content digest,
     written to a temp file and renamed into place. ``total_steps`` is recorded for
@@ -404,6 +406,8 @@ def _save(path: Path, policy, opt, store: QueryStore, bank: deque, st: dict,
         "env_rng": env.unwrapped.np_random.bit_generator.state,
         "total_steps": int(total_steps),
     }
+    if since is not None:  # (step, seconds) where this stretch began: status's latest rate
+        state["since"] = since
     save_checked(path, state, CHECKPOINT_KIND, config_hash)
 
 

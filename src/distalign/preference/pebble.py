@@ -571,6 +571,7 @@ def train_pebble(task: str, cfg: PebbleConfig, teacher_cfg: TeacherConfig, seed:
                 AttributeError) as e:  # ValueError covers the UserErrors of the checks
             raise unfit(path, CHECKPOINT_KIND, e) from None
     previous = run.seconds
+    since = [run.step, run.seconds]  # where the next checkpoint's stretch began (status)
 
     def elapsed() -> float:
         return previous + time.perf_counter() - started
@@ -586,7 +587,9 @@ def train_pebble(task: str, cfg: PebbleConfig, teacher_cfg: TeacherConfig, seed:
             if path is not None and (run.step % cfg.checkpoint_every == 0
                                      or run.step == cfg.total_steps or stop):
                 run.seconds = elapsed()
-                save_checked(path, run.state_dict(), CHECKPOINT_KIND, ckpt_hash)
+                save_checked(path, {**run.state_dict(), "since": since}, CHECKPOINT_KIND,
+                             ckpt_hash)
+                since = [run.step, run.seconds]
             if stop:
                 stopping.stop_now(f"{path} at step {run.step:,} of {cfg.total_steps:,}")
     run.seconds = elapsed()
