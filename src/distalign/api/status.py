@@ -233,9 +233,9 @@ def _progress(c: dict) -> str:
 
 def _rate(c: dict) -> str:
     """Steps/s over the whole run and, where the checkpoint says where its latest stretch
-    began (``since``, written by every checkpointed loop since status read it), over that
-    stretch; the time to go comes from the latest rate when there is one,
-    since the whole run's average carries every earlier pause and slow spell."""
+    began (its ``since``; older checkpoints lack it), over that stretch. The time to go comes
+    from the latest rate when there is one: the whole run's average carries every earlier
+    pause and slow spell."""
     per_s = c["step"] / c["seconds"]
     rate = f"{per_s:.3g} steps/s over its {_span(c['seconds'])} of work"
     d_step = c["step"] - c.get("since_step", c["step"])
