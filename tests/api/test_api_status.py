@@ -70,6 +70,36 @@ def test_the_time_to_go_comes_from_the_latest_rate_when_the_checkpoint_has_one()
     assert status_mod._rate(old) == "3 steps/s over its 100 s of work, about 33 s to go"
 
 
+def test_a_study_reports_how_many_of_its_jobs_are_finished_and_names_those_to_go(tmp_path):
+    from distalign.experiments import common
+
+    assert status_mod.JOBS == common.JOBS_NAME
+    out = tmp_path / "study"
+    keys = [f"cell{i}" for i in range(6)]
+    jobs = [common.Job(k, _square, {"x": i}) for i, k in enumerate(keys)]
+    common.run_jobs(jobs, out, 1, False, "test")
+    (out / "run.json").write_text(json.dumps({"kind": "reproduce test", "status": "finished"}))
+    assert "  parts/: 6 of 6 finished\n" in format_status(run_status(out))
+    for k in keys[1:]:  # as if only the first had finished
+        (out / "parts" / f"{k}.npz").unlink()
+    s = run_status(out)
+    assert s["planned"] == {"parts": 6} and s["to_go"]["parts"] == keys[1:]
+    assert "parts/: 1 of 6 finished; to go: cell1, cell2, cell3, cell4 and 1 more" in \
+        format_status(s)
+    common.plan_jobs(out, [common.Job("later", _square, {"x": 9}), jobs[0]])  # a later wave
+    assert run_status(out)["to_go"]["parts"] == [*keys[1:], "later"]
+    (out / "parts" / "cell0.npz").unlink()  # none finished: still reported, from the list
+    assert "parts/: 0 of 7 finished; to go:" in format_status(run_status(out))
+    (out / "parts" / "jobs.json").write_text("{not json")  # unreadable: no parts line
+    assert "no parts or checkpoints yet" in format_status(run_status(out))
+
+
+def _square(x: int) -> dict:
+    import numpy as np
+
+    return {"y": np.array(x * x)}
+
+
 def test_a_run_whose_process_died_is_reported_stopped_with_how_to_resume(train_run, tmp_path):
     out = tmp_path / "copy"
     out.mkdir()

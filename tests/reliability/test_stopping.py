@@ -157,5 +157,4 @@ def test_a_study_asks_each_busy_worker_once_and_keeps_what_they_saved(tmp_path):
     assert "parts" in e.value.saved
     made = sorted(p.name for p in flags.iterdir())
     assert made == ["a.saved", "a.started", "b.started"], made
-    assert not (tmp_path / "study" / "parts").exists() or not any(
-        (tmp_path / "study" / "parts").iterdir())
+    assert not list((tmp_path / "study" / "parts").glob("*.npz"))  # no job finished

@@ -17,6 +17,7 @@ reused pid; the report says which of the two it used.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import socket
@@ -36,6 +37,11 @@ __all__ = ["format_status", "run_status"]
 TRAIN, PEBBLE, ONLINE = "train checkpoint", "PEBBLE checkpoint", "online PPL checkpoint"
 # the training statistic of the MinAtar and Pong controls (Young & Tian's, Lapan's)
 LAST_EPISODES = 100
+# the study's list of its jobs beside its parts (experiments.common.JOBS_NAME; spelled out so
+# that the report imports no study code; a test holds them equal), and how many of the
+# unfinished jobs the report names
+JOBS = "jobs.json"
+SHOWN_TO_GO = 4
 
 
 def _lock_holder(lock: Path) -> int | None | bool:
@@ -143,6 +149,29 @@ def _preference_progress(path: Path, kind: str, payload: dict) -> dict:
     return info
 
 
+def _job_list(path: Path) -> list[str] | None:
+    """The job keys a study wrote beside its parts (``experiments.common``), or None when
+    the file is unreadable or not such a list: the report then counts parts only."""
+    try:
+        keys = json.loads(path.read_text())["jobs"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    ok = isinstance(keys, list) and all(isinstance(k, str) and "/" not in k for k in keys)
+    return keys if ok else None
+
+
+def _parts_line(done: int, planned: int | None, to_go: list[str]) -> str:
+    """``3 of 4 finished; to go: a`` (a few names, then how many more)."""
+    if planned is None:
+        return f"{done} finished"
+    line = f"{done} of {planned} finished"
+    if to_go:
+        shown = ", ".join(to_go[:SHOWN_TO_GO])
+        more = len(to_go) - SHOWN_TO_GO
+        line += f"; to go: {shown}" + (f" and {more} more" if more > 0 else "")
+    return line
+
+
 def _mtime(path: Path) -> float | None:
     try:
         return path.stat().st_mtime
@@ -191,12 +220,19 @@ def run_status(out: str | os.PathLike) -> dict:
     for p in parts:
         key = str(p.parent.relative_to(out))
         groups[key] = groups.get(key, 0) + 1
+    planned = {str(f.parent.relative_to(out)): keys for f in sorted(out.rglob(f"parts/{JOBS}"))
+               if (keys := _job_list(f)) is not None}
+    to_go = {folder: [k for k in keys if not (out / folder / f"{k}.npz").exists()]
+             for folder, keys in planned.items()}
+    for folder in planned:
+        groups.setdefault(folder, 0)
     ckpts = sorted({*out.glob("checkpoint.pt"), *out.rglob("checkpoints/*.pt")})
     config = record.get("config") if isinstance(record.get("config"), dict) else {}
     return {"out": str(out), "kind": record["kind"], "preset": config.get("preset"),
             "config_hash": record.get("config_hash"), "started": record.get("started"),
             "ended": record.get("ended"), "host": record.get("host"),
             **_liveness(out, record), "parts": groups,
+            "planned": {f: len(k) for f, k in planned.items()}, "to_go": to_go,
             "last_part": max(parts.values(), default=None),
             "checkpoints": [c for c in map(_checkpoint, ckpts) if c is not None]}
 
@@ -262,8 +298,9 @@ def format_status(s: dict, now: float | None = None) -> str:
              f"  started {s['started']}" + (f", ended {s['ended']}" if s.get("ended") else "")
              + (f" on {s['host']}" if s.get("host") else "")]
     for folder, n in s["parts"].items():
-        lines.append(f"  {folder}/: {n} finished")
-    if s["parts"]:
+        lines.append(f"  {folder}/: " + _parts_line(n, s.get("planned", {}).get(folder),
+                                                    s.get("to_go", {}).get(folder, [])))
+    if s["parts"] and s["last_part"] is not None:
         lines.append(f"  last part finished {_ago(s['last_part'], now)}")
     for c in s["checkpoints"]:
         lines.append(f"  {c['file']}: {_progress(c)}; saved {_ago(c['saved'], now)}")

@@ -29,7 +29,7 @@ import numpy as np
 from distalign import stopping
 from distalign.errors import UserError
 from distalign.integrity import CorruptFile, manifest, read_npz, verify_manifest, warn
-from distalign.io import write_bytes
+from distalign.io import write_bytes, write_json
 from distalign.progress import Progress
 
 
@@ -63,6 +63,26 @@ def set_aside(checkpoint: Path, reason: Exception, what: str) -> None:
 
 def _part_path(out: Path, job: Job) -> Path:
     return Path(out) / "parts" / f"{job.key}.npz"
+
+
+JOBS_NAME = "jobs.json"  # beside the parts: every job's key, so `status` can say what is left
+
+
+def plan_jobs(out: Path, jobs: Sequence[Job]) -> None:
+    """Add ``jobs`` to the study's list of its jobs (``parts/jobs.json``, read by ``distalign
+    status``). :func:`run_jobs` adds its own; a study that runs its jobs in several calls
+    (waves, or a phase whose jobs depend on an earlier one) names the ones it knows of first,
+    so the report counts them before they start."""
+    path = Path(out) / "parts" / JOBS_NAME
+    keys: list[str] = []
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        listed = json.loads(path.read_text())["jobs"]
+        if isinstance(listed, list) and all(isinstance(k, str) for k in listed):
+            keys = listed
+    known = set(keys)
+    new = [job.key for job in jobs if job.key not in known]
+    if new or not path.exists():
+        write_json(path, {"jobs": keys + new})
 
 
 _RESERVED = ("_checksums", "_digest")
@@ -221,6 +241,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
             todo.append(job)
         else:
             results[job.key] = data
+    plan_jobs(out, jobs)
     bar = Progress(len(jobs), f"{label} (jobs)", enabled=progress, done=len(results), every=1)
     if workers <= 1 or len(todo) <= 1:
         _init_worker()

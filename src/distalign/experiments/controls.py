@@ -73,7 +73,14 @@ from pathlib import Path
 
 import numpy as np
 
-from distalign.experiments.common import Job, check_preset, load_part, run_jobs, set_aside
+from distalign.experiments.common import (
+    Job,
+    check_preset,
+    load_part,
+    plan_jobs,
+    run_jobs,
+    set_aside,
+)
 from distalign.experiments.figures import kilo_ticks, pyplot
 from distalign.io import save_figure, write_config, write_csv, write_json, write_text
 
@@ -343,6 +350,7 @@ def run_controls(preset: str, out: Path, quiet: bool = False, workers: int | Non
     results: dict = {}
     k = max(1, int(workers or 1))
     waves = [[j for _, _, j in jobs[i:i + k]] for i in range(0, len(jobs), k)]
+    plan_jobs(out, [j for _, _, j in jobs])  # the waves run one run_jobs each
     for i in range(len(waves) + 1):
         if i:
             wave = waves[i - 1]
