@@ -373,6 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the latest training and evaluation scores. Reads only; a stopped run "
                         "resumes when its command is rerun into the same OUT.")
     st.add_argument("dirs", nargs="+", metavar="OUT", type=Path, help="a run directory")
+    st.add_argument("--evals", action="store_true",
+                    help="also print each checkpoint's evaluations so far (step: score; the "
+                    "mean over a batched run's seeds, or the success rate)")
     return parser
 
 
@@ -581,7 +584,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     from distalign.api.status import format_status, run_status
 
     reports = [run_status(d) for d in args.dirs]  # every OUT checked before any is printed
-    print("\n".join(format_status(r) for r in reports), end="")
+    print("\n".join(format_status(r, evals=args.evals) for r in reports), end="")
     return 0
 
 

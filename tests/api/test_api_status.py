@@ -53,6 +53,18 @@ def test_a_finished_train_run_reports_its_checkpoint_progress(train_run, capsys)
     assert "steps/s over its" in out and "to go" not in out  # nothing left to go
 
 
+def test_evals_prints_each_checkpoints_curve_so_far(train_run, capsys):
+    (ck,) = run_status(train_run)["checkpoints"]
+    assert [t for t, _ in ck["evals"]] == [50, 100] and ck["evals"][-1][1] == ck["eval"]
+    assert main(["status", str(train_run)]) == 0
+    assert "evaluations" not in capsys.readouterr().out  # only when asked
+    assert main(["status", "--evals", str(train_run)]) == 0
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert line.startswith("    evaluations (step: score): 50: ") and " · 100: " in line
+    assert status_mod._evals_line([(10, None), (20, float("nan")), (30, -1.5)]) == (
+        "    evaluations (step: score): 10: - · 20: - · 30: -1.5")
+
+
 def test_a_checkpoint_gives_the_rate_of_its_latest_stretch(train_run):
     (ck,) = run_status(train_run)["checkpoints"]
     # saved at step 100; the stretch began at the checkpoint of step 50

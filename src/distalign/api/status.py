@@ -121,8 +121,9 @@ def _train_progress(payload: dict) -> dict:
         info["window"] = min(len(r) for r in started)
     evals = payload.get("evals")
     if evals is not None and evals.shape[0]:
-        row = evals[-1].tolist()
-        info["eval_step"], info["eval"] = int(row[0]), _mean(row[1:])
+        rows = evals.tolist()
+        info["evals"] = [(int(r[0]), _mean(r[1:])) for r in rows]  # mean over the runs
+        info["eval_step"], info["eval"] = info["evals"][-1]
     return info
 
 
@@ -145,7 +146,8 @@ def _preference_progress(path: Path, kind: str, payload: dict) -> dict:
     if isinstance(payload.get("total_steps"), int):  # written since status could read it
         info["total"] = payload["total_steps"]
     if steps:
-        info["eval_step"], info["eval"] = int(steps[-1]), float(success[-1])
+        info["evals"] = [(int(t), float(v)) for t, v in zip(steps, success, strict=True)]
+        info["eval_step"], info["eval"] = info["evals"][-1]
     return info
 
 
@@ -285,8 +287,17 @@ def _rate(c: dict) -> str:
     return rate
 
 
-def format_status(s: dict, now: float | None = None) -> str:
-    """The report of :func:`run_status` as lines of text (what ``distalign status`` prints)."""
+def _evals_line(evals: list[tuple[int, float | None]]) -> str:
+    """``evaluations: 10,000: -150 · 20,000: -98.1 · ...`` (a run's curve so far)."""
+    cells = [f"{t:,}: " + ("-" if v is None or not math.isfinite(v) else f"{v:.3g}")
+             for t, v in evals]
+    return "    evaluations (step: score): " + " · ".join(cells)
+
+
+def format_status(s: dict, now: float | None = None, evals: bool = False) -> str:
+    """The report of :func:`run_status` as lines of text (what ``distalign status`` prints);
+    ``evals`` adds each checkpoint's evaluations so far (``status --evals``): the learning
+    curve of a run that has not written its results yet."""
     now = time.time() if now is None else now
     head = s["kind"] + (f" (preset {s['preset']})" if s.get("preset") else "")
     state = s["state"]
@@ -304,6 +315,8 @@ def format_status(s: dict, now: float | None = None) -> str:
         lines.append(f"  last part finished {_ago(s['last_part'], now)}")
     for c in s["checkpoints"]:
         lines.append(f"  {c['file']}: {_progress(c)}; saved {_ago(c['saved'], now)}")
+        if evals and c.get("evals"):
+            lines.append(_evals_line(c["evals"]))
     if not s["parts"] and not s["checkpoints"]:
         lines.append("  no parts or checkpoints yet")
     return "\n".join(lines) + "\n"
