@@ -34,6 +34,44 @@ def test_lunarlander_smoke_writes_the_contract(tmp_path):
     assert "95 % intervals and ordering" in res["table_md"]
 
 
+def test_a_study_reports_its_finished_cells_before_the_rest(tmp_path, monkeypatch):
+    import signal
+
+    from distalign import stopping
+    from distalign.experiments import deep_pqr
+
+    real = deep_pqr.train_cell
+
+    def stopped_at_qrdqn(**kw):  # the second cell is stopped before it finishes
+        if kw["algo"] == "qrdqn":
+            raise stopping.StopRequested(signal.SIGTERM)
+        return real(**kw)
+
+    # a part's digest names its function: the stand-in keeps the cell's, so the rerun reuses
+    # the part it wrote
+    stopped_at_qrdqn.__qualname__ = real.__qualname__
+    monkeypatch.setattr(deep_pqr, "train_cell", stopped_at_qrdqn)
+    with pytest.raises(stopping.StopRequested):
+        run_lunarlander("smoke", tmp_path, quiet=True, workers=1)
+    partial = json.loads((tmp_path / "results.json").read_text())
+    assert not partial["complete"] and partial["pending"] == ["LunarLander-v3__qrdqn"]
+    assert set(partial["cells"]) == {"LunarLander-v3/pqr"} and "ordering" not in partial
+    pqr = partial["cells"]["LunarLander-v3/pqr"]
+    table = (tmp_path / "table.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| LunarLander-v3"))
+    assert row.endswith(" | – |") and f"{pqr['final_mean']:.1f} ± " in row
+    assert "not finished yet: LunarLander-v3__qrdqn" in table
+    assert {r[0]["eval_return"] for r in _by_step(tmp_path, "qrdqn")} == set()
+    assert len(_by_step(tmp_path, "pqr")) == 2
+    assert (tmp_path / "lunarlander_curves.png").stat().st_size > 0
+
+    monkeypatch.setattr(deep_pqr, "train_cell", real)  # the rerun finishes the study
+    res = run_lunarlander("smoke", tmp_path, quiet=True, workers=1)
+    assert res["complete"] and not res["pending"] and "ordering" in res
+    assert res["cells"]["LunarLander-v3/pqr"] == pqr  # reloaded from its part
+    assert "not finished yet" not in (tmp_path / "table.md").read_text()
+
+
 def _by_step(out, algo):
     import csv
 

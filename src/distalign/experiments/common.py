@@ -231,8 +231,11 @@ def _run_job(fn, kwargs):
 
 
 def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
-             label: str) -> dict[str, dict[str, np.ndarray]]:
-    """Run (or reload) every job; returns key -> arrays."""
+             label: str, on_part: Callable[[dict], object] | None = None,
+             ) -> dict[str, dict[str, np.ndarray]]:
+    """Run (or reload) every job; returns key -> arrays. ``on_part`` is called with the
+    results so far (key -> arrays) each time a job finishes, so a long study can report its
+    finished jobs before the last one is done."""
     results: dict[str, dict[str, np.ndarray]] = {}
     todo = []
     for job in jobs:
@@ -251,6 +254,8 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
                 save_part(_part_path(out, job), job.digest(), data)
                 results[job.key] = data
                 bar.update(len(results))
+                if on_part is not None and len(results) < len(jobs):
+                    on_part(dict(results))
         except stopping.StopRequested as e:
             bar.close()
             kept = f"the finished jobs in {out / 'parts'}"
@@ -268,6 +273,8 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
                     save_part(_part_path(out, job), job.digest(), data)
                     results[job.key] = data
                     bar.update(len(results))
+                    if on_part is not None and len(results) < len(jobs):
+                        on_part(dict(results))
             except stopping.StopRequested as e:
                 stop_workers(pool)
                 _collect_stopped(futures, out, results)

@@ -189,14 +189,31 @@ def run_deep(study: str, preset: str, out: Path, quiet: bool = False, workers: i
                 checkpoint_every=min(CHECKPOINT_EVERY, int(p["steps"])),
                 checkpoint_replay=not env_id.startswith("atari:"))))
             keys.append((env_id, algo, key))
-    res = run_jobs(jobs, out, workers or default_workers(), not quiet, study)
+
+    def summarise(res: dict) -> dict:
+        return _summarise(study, preset, p, out, cells, keys, seeds, res)
+
+    # each finished cell is reported at once: a `paper` study runs for days
+    return summarise(run_jobs(jobs, out, workers or default_workers(), not quiet, study,
+                              on_part=summarise))
+
+
+def _summarise(study: str, preset: str, p: dict, out: Path, cells: list[str],
+               keys: list[tuple[str, str, str]], seeds: list[int], res: dict) -> dict:
+    """results.json, metrics.csv, table.md and the curves from the cells finished so far
+    (``res``: job key -> arrays). The ordering, its intervals and the Atari aggregates need
+    every cell, so a partial table names the cells still to go instead."""
     results: dict = {"study": study, "preset": preset, "seeds": seeds,
                      "statistics": "final = last evaluation; best = max over evaluations of "
                                    "each seed's score, then the mean over seeds (the "
                                    "dissertation's tables report best)",
-                     "eval_epsilon": 1e-3, "cells": {}}
+                     "eval_epsilon": 1e-3, "cells": {},
+                     "complete": all(k in res for _, _, k in keys),
+                     "pending": [k for _, _, k in keys if k not in res]}
     rows = []
     for env_id, algo, key in keys:
+        if key not in res:
+            continue
         d = res[key]
         ev = d["eval_returns"]
         best = ev.max(axis=0)
@@ -210,9 +227,13 @@ def run_deep(study: str, preset: str, out: Path, quiet: bool = False, workers: i
             for s, v in zip(seeds, ev[i].tolist(), strict=True):
                 rows.append({"env": env_id, "algo": algo, "seed": s, "step": st,
                              "eval_return": v})
-    write_csv(out / "metrics.csv", rows)
+    write_csv(out / "metrics.csv", rows,
+              fieldnames=["env", "algo", "seed", "step", "eval_return"])
     table = _table(results, cells, p["algos"])
-    if study in ("atari", "pong-schedules"):
+    if not results["complete"]:
+        table += (f"\nnot finished yet: {', '.join(results['pending'])} (rerun the command to "
+                  "resume; the ordering and its intervals come when every cell is done)\n")
+    elif study in ("atari", "pong-schedules"):
         table += "\n" + _atari_summary(results, cells, p, seeds)
     else:
         results["ordering"] = _ordering(results, cells, p["algos"])
@@ -220,7 +241,7 @@ def run_deep(study: str, preset: str, out: Path, quiet: bool = False, workers: i
     results["table_md"] = table
     write_text(out / "table.md", table)
     _curves(results, cells, p["algos"], out, study,
-            {f"{e}/{a}": res[k]["eval_returns"] for e, a, k in keys})
+            {f"{e}/{a}": res[k]["eval_returns"] for e, a, k in keys if k in res})
     write_json(out / "results.json", results)
     return results
 
@@ -234,9 +255,9 @@ def _table(results: dict, cells: list[str], algos: list[str]) -> str:
     for env_id in cells:
         parts = []
         for a in algos:
-            c = results["cells"][f"{env_id}/{a}"]
-            parts.append(f"{c['final_mean']:.1f} ± {c['final_std']:.1f} / "
-                         f"{c['best_mean']:.1f} ± {c['best_std']:.1f}")
+            c = results["cells"].get(f"{env_id}/{a}")
+            parts.append("–" if c is None else f"{c['final_mean']:.1f} ± {c['final_std']:.1f} "
+                         f"/ {c['best_mean']:.1f} ± {c['best_std']:.1f}")
         lines.append(f"| {env_id} | " + " | ".join(parts) + " |")
     return "\n".join(lines) + "\n"
 
@@ -350,6 +371,8 @@ def _curves(results: dict, cells: list[str], algos: list[str], out: Path, study:
         ax = axes[i // cols][i % cols]
         for a in algos:
             key = f"{env_id}/{a}"
+            if key not in per_seed:  # not finished yet
+                continue
             mean_band(ax, results["cells"][key]["eval_steps"], np.asarray(per_seed[key]).T,
                       label=LABELS.get(a, a))
         ax.set_title(env_id, fontsize=8)
@@ -358,7 +381,8 @@ def _curves(results: dict, cells: list[str], algos: list[str], out: Path, study:
     axes[0][0].set_ylabel(f"evaluation return (mean over {n_seeds(n)})")
     if n > 1:
         band_legend_entry(axes[0][0])
-    axes[0][0].legend(fontsize=6)
+    if axes[0][0].get_legend_handles_labels()[0]:  # a partial figure may have none there
+        axes[0][0].legend(fontsize=6)
     for j in range(len(cells), rows * cols):
         axes[j // cols][j % cols].axis("off")
     fig.suptitle(f"{study}: evaluation return; preset {results['preset']}, {n_seeds(n)}",
