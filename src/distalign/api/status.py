@@ -288,7 +288,8 @@ def _rate(c: dict) -> str:
 
 
 def _evals_line(evals: list[tuple[int, float | None]]) -> str:
-    """``evaluations: 10,000: -150 · 20,000: -98.1 · ...`` (a run's curve so far)."""
+    """``evaluations (step: score): 10,000: -150 · 20,000: -98.1 · ...``: a run's curve so
+    far, ``-`` where a score is missing."""
     cells = [f"{t:,}: " + ("-" if v is None or not math.isfinite(v) else f"{v:.3g}")
              for t, v in evals]
     return "    evaluations (step: score): " + " · ".join(cells)
