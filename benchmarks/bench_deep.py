@@ -9,6 +9,10 @@ Sections (``--only`` picks some, repeatable; default all):
 * ``minatar``  the same on MinAtar Breakout with the MinAtar torso (conv 16 3x3, fc 128) in
                both libraries (sb3 gets an equivalent features extractor) at the ``minatar``
                preset's learning settings.
+* ``lunar-profile``  where a step of ``reproduce lunarlander --preset paper`` goes: its 5
+               seeds batched in one learner at Table A.1's LunarLander setting; ms per batched
+               step and update, the operators' shares of an update (``torch.profiler``), and
+               the GFLOP/s of the layer products at the study's shapes. No floor.
 * ``atari``    Pong under the no-ops protocol: environment frames/s alone (random actions), and
                environment + learner frames/s of QR-DQN with the Nature CNN at the ``atari``
                preset (one update per 4 agent steps = 16 frames), on CPU, and on CUDA when a
@@ -37,9 +41,18 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_nchain import Report, _warm_numba, machine, own_peak_rss_bytes, set_threads  # noqa: E402
+from bench_nchain import (  # noqa: E402
+    Report,
+    _warm_numba,
+    add_shares,
+    interleaved,
+    machine,
+    own_peak_rss_bytes,
+    profile_updates,
+    set_threads,
+)
 
-SECTIONS = ("lunar", "minatar", "atari")
+SECTIONS = ("lunar", "lunar-profile", "minatar", "atari")
 DEFAULT_OUT = Path("benchmarks/results/bench_deep.json")
 
 
@@ -191,6 +204,46 @@ def bench_learners(rep: Report, section: str, env_id: str, preset: str, steps: i
     rep.add(section, "PQR overhead over QR-DQN", 100 * over, "%", floor="< 5 %", ok=over < 0.05)
 
 
+def bench_lunar_profile(rep: Report, steps: int, start: int, seeds: int = 5) -> None:
+    """The paper study's cell: ``seeds`` runs batched, as ``deep_pqr.train_cell`` trains them."""
+    import statistics
+
+    from distalign.distributional.trainer import train
+
+    cfg = _agent_config("lunarlander", "pqr", start, steps)
+    t0 = time.perf_counter()
+    train([cfg] * seeds, "LunarLander-v3", list(range(seeds)), steps, progress=False)
+    wall = time.perf_counter() - t0
+    rep.add("lunar-profile", f"PQR, {seeds} seeds batched: agent steps/s (all seeds step "
+            "together)", steps / wall, "steps/s", wall_s=wall, steps=steps, start=start)
+    first, last = 1, max(2, (steps - start) // 2)
+    rows, span = profile_updates(lambda: train([cfg] * seeds, "LunarLander-v3",
+                                               list(range(seeds)), start + last + 1,
+                                               progress=False), first, last)
+    rep.add("lunar-profile", "ms per batched update (profiled window)",
+            1e3 * span / (last - first), "ms", updates=last - first)
+    add_shares(rep, "lunar-profile", f"share of an update ({seeds} seeds)", rows,
+               last - first, top=8)
+    b, hid, obs, out = cfg.batch_size, cfg.hidden, 8, 4 * cfg.n_quantiles
+    dims = [obs, *hid, out]
+    flop = 0.0
+    for i, o in zip(dims[:-1], dims[1:], strict=False):
+        x, w, bias = torch.randn(seeds, b, i), torch.randn(seeds, i, o), torch.randn(seeds, 1, o)
+        ts = interleaved({"fwd": lambda x=x, w=w, bias=bias: torch.baddbmm(bias, x, w)}, 100, 10)
+        sec = statistics.median(ts["fwd"])
+        flop += 2 * seeds * b * i * o
+        rep.add("lunar-profile", f"layer product {seeds} x {b} x {i} @ {i} x {o}",
+                2 * seeds * b * i * o / sec / 1e9, "GFLOP/s", ms=sec * 1e3)
+    sq = torch.randn(1024, 1024)
+    sec = statistics.median(interleaved({"sq": lambda: sq @ sq}, 20, 3)["sq"])
+    rep.add("lunar-profile", "reference: 1024 x 1024 @ 1024 x 1024", 2 * 1024**3 / sec / 1e9,
+            "GFLOP/s", ms=sec * 1e3)
+    # forward on the batch (online, with grad) and on the next states (target), and the
+    # backward's two products per layer (input and weight gradients)
+    rep.add("lunar-profile", "layer products per update (2 forwards + backward)",
+            4 * flop / 1e9, "GFLOP")
+
+
 def bench_atari(rep: Report, steps: int, start: int) -> None:
     r = _spawn({"kind": "atari-env", "steps": steps * 2, "seed": 0})
     rep.add("atari", "Pong noops env alone (random actions)", r["frames_per_s"], "frames/s", **r)
@@ -226,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     runners = {
         "lunar": lambda: bench_learners(rep, "lunar", "LunarLander-v3", "lunarlander",
                                         args.steps, args.start, args.repeats),
+        "lunar-profile": lambda: bench_lunar_profile(rep, args.steps, args.start),
         "minatar": lambda: bench_learners(rep, "minatar", "minatar:breakout", "minatar",
                                           args.steps, args.start, args.repeats),
         "atari": lambda: bench_atari(rep, args.start + max(500, args.steps // 3), args.start),

@@ -719,7 +719,6 @@ def bench_study(rep: Report, quick: bool, study_out: Path | None) -> None:
 
 def bench_profile(rep: Report, quick: bool) -> None:
     """ms per run-update of the study's learner by batch size, then an operator profile."""
-    import distalign.distributional.agent as agent_mod
     from distalign.experiments.nchain import train_nchain_batch
 
     steps, timed = (700, 200) if quick else (2000, 1500)  # 500 random start steps first
@@ -730,26 +729,9 @@ def bench_profile(rep: Report, quick: bool) -> None:
         ms = (time.perf_counter() - t0) / (r * timed) * 1e3
         rep.add("profile", f"ms per run-update, R = {r}", ms, "ms", runs=r, steps=steps)
 
-    from torch.profiler import ProfilerActivity, profile
-
-    update, seen, prof = agent_mod.QuantileAgent.update, [0], profile(
-        activities=[ProfilerActivity.CPU])
     first, last = (100, 200) if quick else (1000, 1300)
-
-    def profiled(self):
-        seen[0] += 1
-        if seen[0] == first:
-            prof.__enter__()
-        out = update(self)
-        if seen[0] == last:
-            prof.__exit__(None, None, None)
-        return out
-
-    agent_mod.QuantileAgent.update = profiled
-    try:
-        train_nchain_batch("qrdqn", {}, 500 + last + 10, list(range(4)), [[5.0, 13.0]] * 4)
-    finally:
-        agent_mod.QuantileAgent.update = update
+    rows, _ = profile_updates(lambda: train_nchain_batch(
+        "qrdqn", {}, 500 + last + 10, list(range(4)), [[5.0, 13.0]] * 4), first, last)
     # the head's product on the 5 states, and a plain copy of the same weights: whether the
     # matmuls are held back by memory or by arithmetic at this shape
     h, w, b = torch.randn(4, 5, 256), torch.randn(4, 256, 1200), torch.randn(4, 1, 1200)
@@ -759,12 +741,50 @@ def bench_profile(rep: Report, quick: bool) -> None:
             / fwd / 1e9, "GFLOP/s", ms=fwd * 1e3)
     rep.add("profile", "copy of the head's weights (4 runs, 4.9 MB)", 2 * w.numel() * 4
             / cpy / 1e9, "GB/s", ms=cpy * 1e3)
+    add_shares(rep, "profile", "share of an update (R = 4)", rows, last - first)
+
+
+def profile_updates(run: Callable[[], object], first: int, last: int) -> tuple[list, float]:
+    """Operator rows of ``torch.profiler`` over the learner's updates ``first``..``last`` of
+    ``run()``, most self time first, and the window's wall seconds. Only whole updates are
+    inside the window, so the shares are those of an update, not of acting or the env."""
+    from torch.profiler import ProfilerActivity, profile
+
+    import distalign.distributional.agent as agent_mod
+
+    update, seen, prof = agent_mod.QuantileAgent.update, [0], profile(
+        activities=[ProfilerActivity.CPU])
+    span = [0.0]
+
+    def profiled(self):
+        seen[0] += 1
+        if seen[0] == first:
+            prof.__enter__()
+            span[0] = time.perf_counter()
+        out = update(self)
+        if seen[0] == last:
+            span[0] = time.perf_counter() - span[0]
+            prof.__exit__(None, None, None)
+        return out
+
+    agent_mod.QuantileAgent.update = profiled
+    try:
+        run()
+    finally:
+        agent_mod.QuantileAgent.update = update
+    if seen[0] < last:
+        raise RuntimeError(f"the run made {seen[0]} updates, fewer than the window's {last}")
     rows = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    return rows, span[0]
+
+
+def add_shares(rep: Report, section: str, label: str, rows: list, updates: int,
+               top: int = 6) -> None:
+    """The ``top`` operators' shares of the profiled self time, with calls per update."""
     total = sum(e.self_cpu_time_total for e in rows)
-    for e in rows[:6]:
-        rep.add("profile", f"share of an update (R = 4): {e.key}",
-                100.0 * e.self_cpu_time_total / total, "%",
-                calls_per_update=e.count / (last - first))
+    for e in rows[:top]:
+        rep.add(section, f"{label}: {e.key}", 100.0 * e.self_cpu_time_total / total, "%",
+                calls_per_update=e.count / updates)
 
 
 # ---------------------------------------------------------------------------------- driver
