@@ -52,8 +52,10 @@ STUDY_PRESETS = {
                   "seeds": 3, "steps": 60_000, "eval_every": 10_000, "eval_episodes": 5,
                   "agent_preset": "lunarlander", "agent": {}},
         # The text gives no LunarLander training length; 500k steps is our choice. 5 seeds,
-        # so that each ordering of the four comes with a usable 95 % interval.
-        "paper": {"envs": ["LunarLander-v3"], "algos": ["pqr", "pdltv", "dltv", "qrdqn"],
+        # so that each ordering of the four comes with a usable 95 % interval. QR-DQN second:
+        # with --workers 2 the first two cells are PQR and the baseline, whose learning is
+        # the evidence every comparison needs, so they are reported first.
+        "paper": {"envs": ["LunarLander-v3"], "algos": ["pqr", "qrdqn", "pdltv", "dltv"],
                   "seeds": 5, "steps": 500_000, "eval_every": 10_000, "eval_episodes": 10,
                   "agent_preset": "lunarlander", "agent": {}},
     },
