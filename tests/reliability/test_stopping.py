@@ -158,3 +158,39 @@ def test_a_study_asks_each_busy_worker_once_and_keeps_what_they_saved(tmp_path):
     made = sorted(p.name for p in flags.iterdir())
     assert made == ["a.saved", "a.started", "b.started"], made
     assert not list((tmp_path / "study" / "parts").glob("*.npz"))  # no job finished
+
+
+def finishing_job(flags: str, name: str) -> dict:
+    """A stand-in for a cell in its last step: asked to stop, it finishes and returns."""
+    Path(flags, f"{name}.started").touch()
+    with stopping.deferred():
+        for _ in range(3000):
+            time.sleep(0.01)
+            if stopping.pending() is not None:
+                break
+    return {"x": np.ones(1)}
+
+
+def test_a_job_that_finishes_as_the_study_stops_is_reported_with_the_rest(tmp_path):
+    """The part of a job that finished while its worker was being stopped is saved, and the
+    study's report (``on_part``) is rewritten with it before the study exits."""
+    flags = tmp_path / "flags"
+    flags.mkdir()
+    jobs = [Job("a", finishing_job, dict(flags=str(flags), name="a")),
+            Job("b", saving_job, dict(flags=str(flags), name="b", defer=False))]
+    reported: list[set] = []
+
+    def signal_when_busy():
+        deadline = time.monotonic() + TIMEOUT
+        while not all((flags / f"{n}.started").exists() for n in ("a", "b")):
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.02)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=signal_when_busy, daemon=True).start()
+    with stopping.handling(), pytest.raises(stopping.StopRequested):
+        run_jobs(jobs, tmp_path / "study", 2, False, "test",
+                 on_part=lambda res: reported.append(set(res)))
+    assert reported == [{"a"}]
+    assert [p.stem for p in (tmp_path / "study" / "parts").glob("*.npz")] == ["a"]

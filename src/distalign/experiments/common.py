@@ -235,7 +235,8 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
              ) -> dict[str, dict[str, np.ndarray]]:
     """Run (or reload) every job; returns key -> arrays. ``on_part`` is called with the
     results so far (key -> arrays) each time a job finishes, so a long study can report its
-    finished jobs before the last one is done."""
+    finished jobs before the last one is done; also after a stop request, when jobs finished
+    while their workers were being stopped."""
     results: dict[str, dict[str, np.ndarray]] = {}
     todo = []
     for job in jobs:
@@ -277,8 +278,11 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
                         on_part(dict(results))
             except stopping.StopRequested as e:
                 stop_workers(pool)
+                before = len(results)
                 _collect_stopped(futures, out, results)
                 bar.close()
+                if on_part is not None and len(results) > before:
+                    on_part(dict(results))  # jobs that finished as the request came
                 raise stopping.StopRequested(
                     e.signum, f"the finished jobs in {out / 'parts'} (and a checkpoint of "
                     "each running job that keeps one)") from None
