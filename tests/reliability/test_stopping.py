@@ -133,6 +133,19 @@ def saving_job(flags: str, name: str, defer: bool) -> dict:
     return {"x": np.zeros(1)}
 
 
+def _signal_when_started(flags: Path, names: tuple[str, ...], signum: int) -> None:
+    """Signal this process, from a thread, once every named stand-in job has started."""
+    def signal_when_busy():
+        deadline = time.monotonic() + TIMEOUT
+        while not all((flags / f"{n}.started").exists() for n in names):
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.02)
+        os.kill(os.getpid(), signum)
+
+    threading.Thread(target=signal_when_busy, daemon=True).start()
+
+
 def test_a_study_asks_each_busy_worker_once_and_keeps_what_they_saved(tmp_path):
     """SIGINT to the study's process while both workers are busy: the one in a saving loop
     saves, the other stops at once, the queued job never starts, and the study ends with
@@ -142,15 +155,7 @@ def test_a_study_asks_each_busy_worker_once_and_keeps_what_they_saved(tmp_path):
     jobs = [Job(n, saving_job, dict(flags=str(flags), name=n, defer=d))
             for n, d in (("a", True), ("b", False), ("c", True))]
 
-    def signal_when_busy():
-        deadline = time.monotonic() + TIMEOUT
-        while not all((flags / f"{n}.started").exists() for n in ("a", "b")):
-            if time.monotonic() > deadline:
-                return
-            time.sleep(0.02)
-        os.kill(os.getpid(), signal.SIGINT)
-
-    threading.Thread(target=signal_when_busy, daemon=True).start()
+    _signal_when_started(flags, ("a", "b"), signal.SIGINT)
     with stopping.handling(), pytest.raises(stopping.StopRequested) as e:
         run_jobs(jobs, tmp_path / "study", 2, False, "test")
     assert e.value.signum == signal.SIGINT
@@ -180,15 +185,7 @@ def test_a_job_that_finishes_as_the_study_stops_is_reported_with_the_rest(tmp_pa
             Job("b", saving_job, dict(flags=str(flags), name="b", defer=False))]
     reported: list[set] = []
 
-    def signal_when_busy():
-        deadline = time.monotonic() + TIMEOUT
-        while not all((flags / f"{n}.started").exists() for n in ("a", "b")):
-            if time.monotonic() > deadline:
-                return
-            time.sleep(0.02)
-        os.kill(os.getpid(), signal.SIGTERM)
-
-    threading.Thread(target=signal_when_busy, daemon=True).start()
+    _signal_when_started(flags, ("a", "b"), signal.SIGTERM)
     with stopping.handling(), pytest.raises(stopping.StopRequested):
         run_jobs(jobs, tmp_path / "study", 2, False, "test",
                  on_part=lambda res: reported.append(set(res)))
