@@ -29,7 +29,7 @@ import numpy as np
 from distalign import stopping
 from distalign.errors import UserError
 from distalign.integrity import CorruptFile, manifest, read_npz, verify_manifest, warn
-from distalign.io import write_bytes, write_json
+from distalign.io import OutputError, write_bytes, write_json
 from distalign.progress import Progress
 
 
@@ -38,11 +38,31 @@ class Job:
     key: str  # file-name-safe identifier
     fn: Callable[..., dict[str, np.ndarray]]  # top-level function, picklable
     kwargs: dict  # JSON-serialisable arguments (recorded for resume checks)
+    # the arguments that are paths inside the study's folder (a checkpoint, a data folder)
+    files: tuple[str, ...] = ()
 
-    def digest(self) -> str:
-        blob = json.dumps({"fn": self.fn.__qualname__, **self.kwargs}, sort_keys=True,
+    def digest(self, out: str | os.PathLike | None = None) -> str:
+        """What the job's part is checked against on resume: its function and arguments.
+
+        With ``out`` (the study's folder), the ``files`` arguments enter relative to it:
+        where the folder lies does not change what the job computes, so a folder moved, or
+        named by another path (absolute, relative, ``.``), keeps its finished parts. Without
+        ``out`` they enter as written: the digest of parts saved before that rule (still
+        accepted where the path is the same, see :func:`load_job_part`)."""
+        kwargs = dict(self.kwargs)
+        if out is not None:
+            for name in self.files:
+                if kwargs.get(name) is not None:
+                    kwargs[name] = _relative(kwargs[name], out)
+        blob = json.dumps({"fn": self.fn.__qualname__, **kwargs}, sort_keys=True,
                           default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _relative(path: str | os.PathLike, out: str | os.PathLike) -> str:
+    """``path`` as ``<out>/a/b``, relative to the study's folder ``out``, however spelled."""
+    rel = os.path.relpath(os.path.abspath(path), os.path.abspath(out))
+    return "<out>/" + Path(rel).as_posix()
 
 
 def set_aside(checkpoint: Path, reason: Exception, what: str) -> None:
@@ -96,9 +116,14 @@ def load_part(path: Path, digest: str) -> dict[str, np.ndarray] | None:
     place, arrays missing or differing from its per-array checksum manifest, or computed for
     another configuration (``digest``, the job's). It never raises and never returns arrays
     other than the ones :func:`save_part` wrote."""
-    path = Path(path)
+    return _load_part(Path(path), (digest,))[0]
+
+
+def _load_part(path: Path, accepted: tuple[str, ...]
+               ) -> tuple[dict[str, np.ndarray] | None, str | None]:
+    """:func:`load_part` for any of the ``accepted`` digests; also returns the one it had."""
     if not path.exists():
-        return None
+        return None, None
     try:
         data = read_npz(path, required=_RESERVED)
         listed = data.pop("_checksums")
@@ -108,10 +133,24 @@ def load_part(path: Path, digest: str) -> dict[str, np.ndarray] | None:
         saved = data.pop("_digest")
     except CorruptFile as e:
         warn(f"recomputing {path}: {e}")
-        return None
-    if saved.dtype.kind != "U" or saved.shape != () or str(saved) != digest:
+        return None, None
+    if saved.dtype.kind != "U" or saved.shape != () or str(saved) not in accepted:
         warn(f"recomputing {path}: it was computed for a different configuration")
-        return None
+        return None, None
+    return data, str(saved)
+
+
+def load_job_part(out: Path, job: Job) -> dict[str, np.ndarray] | None:
+    """A finished job's arrays from ``out/parts``, or None (see :func:`load_part`).
+
+    A part saved before digests were taken relative to the study's folder (its digest names
+    the folder's path as then written) is still accepted when that path is this one, and is
+    saved again under the folder-independent digest, so that it survives a later move."""
+    path, digest = _part_path(out, job), job.digest(out)
+    data, saved = _load_part(path, (digest, job.digest()))
+    if data is not None and saved != digest:
+        with contextlib.suppress(OSError, OutputError):  # read-only: taken, not rewritten
+            save_part(path, digest, data)
     return data
 
 
@@ -240,7 +279,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
     results: dict[str, dict[str, np.ndarray]] = {}
     todo = []
     for job in jobs:
-        data = load_part(_part_path(out, job), job.digest())
+        data = load_job_part(out, job)
         if data is None:
             todo.append(job)
         else:
@@ -252,7 +291,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
         try:
             for job in todo:
                 data = job.fn(**job.kwargs)
-                save_part(_part_path(out, job), job.digest(), data)
+                save_part(_part_path(out, job), job.digest(out), data)
                 results[job.key] = data
                 bar.update(len(results))
                 if on_part is not None and len(results) < len(jobs):
@@ -271,7 +310,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
                 for fut in as_completed(futures):
                     job = futures[fut]
                     data = fut.result()
-                    save_part(_part_path(out, job), job.digest(), data)
+                    save_part(_part_path(out, job), job.digest(out), data)
                     results[job.key] = data
                     bar.update(len(results))
                     if on_part is not None and len(results) < len(jobs):
@@ -303,7 +342,7 @@ def _collect_stopped(futures: dict, out: Path, results: dict) -> None:
             data = fut.result()
         except (CancelledError, BrokenProcessPool, KeyboardInterrupt):
             continue
-        save_part(_part_path(out, job), job.digest(), data)
+        save_part(_part_path(out, job), job.digest(out), data)
         results[job.key] = data
 
 

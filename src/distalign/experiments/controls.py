@@ -76,7 +76,7 @@ import numpy as np
 from distalign.experiments.common import (
     Job,
     check_preset,
-    load_part,
+    load_job_part,
     plan_jobs,
     run_jobs,
     set_aside,
@@ -329,7 +329,7 @@ def _jobs(p: dict, out: Path) -> list[tuple[str, int, Job]]:
                 eval_episodes=int(p["eval_episodes"]),
                 final_episodes=int(p["final_episodes"]),
                 checkpoint=str(out / "checkpoints" / f"{key}.pt"),
-                checkpoint_every=min(CHECKPOINT_EVERY, steps)))))
+                checkpoint_every=min(CHECKPOINT_EVERY, steps)), files=("checkpoint",))))
     return jobs
 
 
@@ -358,7 +358,7 @@ def run_controls(preset: str, out: Path, quiet: bool = False, workers: int | Non
                      f"controls {', '.join(j.key for j in wave)}")
         done = {}
         for env_id, seed, job in jobs:
-            data = load_part(out / "parts" / f"{job.key}.npz", job.digest())
+            data = load_job_part(out, job)
             if data is not None:
                 done[(env_id, seed)] = (job, data)
         results = _summarise(preset, p, jobs, done)

@@ -189,7 +189,7 @@ def run_deep(study: str, preset: str, out: Path, quiet: bool = False, workers: i
                 eval_episodes=int(p["eval_episodes"]), env_kwargs=env_kwargs,
                 checkpoint=str(out / "checkpoints" / f"{key}.pt"),
                 checkpoint_every=min(CHECKPOINT_EVERY, int(p["steps"])),
-                checkpoint_replay=not env_id.startswith("atari:"))))
+                checkpoint_replay=not env_id.startswith("atari:")), files=("checkpoint",)))
             keys.append((env_id, algo, key))
 
     def summarise(res: dict) -> dict:

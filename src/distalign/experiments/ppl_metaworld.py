@@ -164,7 +164,8 @@ def run_ppl_metaworld(preset: str, out: Path, quiet: bool = False, workers: int 
                         key = f"{task}__{kind}__{pairing}__{method}__s{seed}"
                         jobs.append(Job(key, train_job, dict(task=task, data_dir=str(d),
                                                              pairing=pairing, method=method,
-                                                             seed=seed, p=training)))
+                                                             seed=seed, p=training),
+                                            files=("data_dir",)))
                         cells.append((task, kind, pairing, method, seed, key))
     res = run_jobs(jobs, out, workers or default_workers(), not quiet, "ppl-metaworld")
     results: dict = {"preset": preset, "seeds": seeds, "datasets": {

@@ -214,7 +214,7 @@ def run_ppl_online(preset: str, out: Path, quiet: bool = False, workers: int | N
             digest = hashlib.sha256(json.dumps(kw, sort_keys=True).encode()).hexdigest()[:10]
             key = f"{task}__{method}__q{factor:g}__L{lookahead}__s{seed}"
             kw["checkpoint"] = str(out / "checkpoints" / f"{key}_{digest}.pt")
-            jobs.append(Job(key, train_job, kw))
+            jobs.append(Job(key, train_job, kw, files=("checkpoint",)))
             cells.append((group, task, method, factor, lookahead, key))
 
     for task in p["tasks"]:

@@ -456,7 +456,8 @@ def run_ppl_tabular(preset: str, out: Path, quiet: bool = False, workers: int | 
                                             method=method, cfg=cfg,
                                             seeds=run_seeds or seeds, T=seg_T or T, M=M,
                                             flip=flip, dataset_dir=ddir, label_rule=rule,
-                                            label_model=model)))
+                                            label_model=model),
+                            files=("dataset_dir",)))
         cells.append((tag, rule, model, mname, kind, pairing, variant, cfg, flip, key))
 
     designs = grid_designs(T)  # the grid first: the part of quick-core that matters most

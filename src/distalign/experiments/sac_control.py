@@ -135,7 +135,7 @@ def run_sac_control(preset: str, out: Path, quiet: bool = False, workers: int | 
             digest = hashlib.sha256(json.dumps(same, sort_keys=True).encode()).hexdigest()[:10]
             key = f"{task}__{method}__s{seed}"
             kw["checkpoint"] = str(out / "checkpoints" / f"{key}_{digest}.pt")
-            jobs.append(Job(key, train_job, kw))
+            jobs.append(Job(key, train_job, kw, files=("checkpoint",)))
             cells.append((task, seed, key))
     res = run_jobs(jobs, out, workers or default_workers(), not quiet, "sac-control")
     results: dict = {"study": "sac-control", "preset": preset, "method": method,
