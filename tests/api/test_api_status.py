@@ -106,6 +106,48 @@ def test_a_study_reports_how_many_of_its_jobs_are_finished_and_names_those_to_go
     assert "no parts or checkpoints yet" in format_status(run_status(out))
 
 
+def _peek(out: str, x: int) -> dict:
+    """A stand-in job that reads the study's status while it runs."""
+    import numpy as np
+
+    return {"text": np.array(format_status(run_status(out)))}
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/locks"), reason="reads /proc/locks (Linux)")
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_running_study_names_the_jobs_being_computed(tmp_path, workers):
+    import socket
+
+    from distalign.experiments import common
+
+    assert status_mod.RUNNING == common.RUNNING_SUFFIX
+    out = tmp_path / "study"
+    (out / "parts").mkdir(parents=True)
+    (out / "run.json").write_text(json.dumps({"kind": "reproduce test", "status": "running"}))
+    # left by a killed run, naming a live process: the next run into the folder removes it
+    (out / "parts" / "b.running").write_text(json.dumps({"pid": os.getpid(),
+                                                          "host": socket.gethostname()}))
+    jobs = [common.Job(k, _peek, {"out": str(out), "x": i}) for i, k in enumerate("ab")]
+    fd = os.open(out / ".distalign.lock", os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the study's command holds it
+        res = common.run_jobs(jobs, out, workers, False, "test")
+    finally:
+        os.close(fd)
+    seen = {k: str(res[k]["text"]) for k in "ab"}
+    if workers == 1:
+        assert "parts/: 0 of 2 finished; to go: a (running), b\n" in seen["a"]
+        assert "parts/: 1 of 2 finished; to go: b (running)\n" in seen["b"]
+    else:  # each job sees itself running; the other may or may not have started
+        assert "a (running)" in seen["a"] and "b (running)" in seen["b"]
+    assert not list((out / "parts").glob("*.running"))
+    (out / "parts" / "a.npz").unlink()
+    (out / "parts" / "a.running").write_text(json.dumps({"pid": os.getpid(),
+                                                          "host": socket.gethostname()}))
+    # not running (no lock): a marker is not believed
+    assert "to go: a\n" in format_status(run_status(out))
+
+
 def _square(x: int) -> dict:
     import numpy as np
 

@@ -42,6 +42,8 @@ LAST_EPISODES = 100
 # unfinished jobs the report names
 JOBS = "jobs.json"
 SHOWN_TO_GO = 4
+# beside a part while a process computes its job (experiments.common.RUNNING_SUFFIX)
+RUNNING = ".running"
 
 
 def _lock_holder(lock: Path) -> int | None | bool:
@@ -162,16 +164,31 @@ def _job_list(path: Path) -> list[str] | None:
     return keys if ok else None
 
 
-def _parts_line(done: int, planned: int | None, to_go: list[str]) -> str:
-    """``3 of 4 finished; to go: a`` (a few names, then how many more)."""
+def _parts_line(done: int, planned: int | None, to_go: list[str],
+                running: list[str] = ()) -> str:
+    """``3 of 4 finished; to go: a (running), b`` (a few names, then how many more; the
+    running ones first)."""
     if planned is None:
         return f"{done} finished"
     line = f"{done} of {planned} finished"
     if to_go:
-        shown = ", ".join(to_go[:SHOWN_TO_GO])
+        busy = [k for k in to_go if k in running]
+        to_go = busy + [k for k in to_go if k not in running]
+        shown = ", ".join(k + (" (running)" if k in running else "")
+                          for k in to_go[:SHOWN_TO_GO])
         more = len(to_go) - SHOWN_TO_GO
         line += f"; to go: {shown}" + (f" and {more} more" if more > 0 else "")
     return line
+
+
+def _marker_alive(path: Path) -> bool:
+    """Whether a job's running marker names a live process on this host (a marker from
+    another host, or one that cannot be read, does not count)."""
+    try:
+        held = json.loads(path.read_text())
+        return held.get("host") == socket.gethostname() and _pid_alive(held.get("pid"))
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _mtime(path: Path) -> float | None:
@@ -228,13 +245,18 @@ def run_status(out: str | os.PathLike) -> dict:
              for folder, keys in planned.items()}
     for folder in planned:
         groups.setdefault(folder, 0)
+    alive = _liveness(out, record)
+    running = {folder: [k for k in keys if alive["state"] == "running"
+                        and _marker_alive(out / folder / f"{k}{RUNNING}")]
+               for folder, keys in to_go.items()}
     ckpts = sorted({*out.glob("checkpoint.pt"), *out.rglob("checkpoints/*.pt")})
     config = record.get("config") if isinstance(record.get("config"), dict) else {}
     return {"out": str(out), "kind": record["kind"], "preset": config.get("preset"),
             "config_hash": record.get("config_hash"), "started": record.get("started"),
             "ended": record.get("ended"), "host": record.get("host"),
-            **_liveness(out, record), "parts": groups,
+            **alive, "parts": groups,
             "planned": {f: len(k) for f, k in planned.items()}, "to_go": to_go,
+            "running": running,
             "last_part": max(parts.values(), default=None),
             "checkpoints": [c for c in map(_checkpoint, ckpts) if c is not None]}
 
@@ -311,7 +333,8 @@ def format_status(s: dict, now: float | None = None, evals: bool = False) -> str
              + (f" on {s['host']}" if s.get("host") else "")]
     for folder, n in s["parts"].items():
         lines.append(f"  {folder}/: " + _parts_line(n, s.get("planned", {}).get(folder),
-                                                    s.get("to_go", {}).get(folder, [])))
+                                                    s.get("to_go", {}).get(folder, []),
+                                                    s.get("running", {}).get(folder, [])))
     if s["parts"] and s["last_part"] is not None:
         lines.append(f"  last part finished {_ago(s['last_part'], now)}")
     for c in s["checkpoints"]:

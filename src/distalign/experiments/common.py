@@ -15,6 +15,7 @@ import io
 import json
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -264,9 +265,33 @@ def _init_worker() -> None:
         pass
 
 
-def _run_job(fn, kwargs):
-    with stopping.in_job():
+RUNNING_SUFFIX = ".running"  # parts/<key>.running while a process computes the job
+
+
+@contextlib.contextmanager
+def _running(marker: Path):
+    """``parts/<key>.running`` (the process's pid and host) while the job runs, so that
+    ``distalign status`` tells a cell being trained from one waiting for a worker. A marker
+    is a hint, not an output: a failed write is ignored, and a killed run's markers are
+    removed by the next run into the folder (:func:`run_jobs`, which holds its lock)."""
+    tmp = marker.with_name(f".{marker.name}.{os.getpid()}.tmp")
+    with contextlib.suppress(OSError):
+        tmp.write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname()}))
+        os.replace(tmp, marker)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            marker.unlink()
+
+
+def _run_job(fn, kwargs, marker: str):
+    with stopping.in_job(), _running(Path(marker)):
         return fn(**kwargs)
+
+
+def _marker(out: Path, job: Job) -> Path:
+    return Path(out) / "parts" / f"{job.key}{RUNNING_SUFFIX}"
 
 
 def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
@@ -285,12 +310,16 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
         else:
             results[job.key] = data
     plan_jobs(out, jobs)
+    for job in jobs:  # left by a killed run: no process of this folder is running them
+        with contextlib.suppress(OSError):
+            _marker(out, job).unlink()
     bar = Progress(len(jobs), f"{label} (jobs)", enabled=progress, done=len(results), every=1)
     if workers <= 1 or len(todo) <= 1:
         _init_worker()
         try:
             for job in todo:
-                data = job.fn(**job.kwargs)
+                with _running(_marker(out, job)):
+                    data = job.fn(**job.kwargs)
                 save_part(_part_path(out, job), job.digest(out), data)
                 results[job.key] = data
                 bar.update(len(results))
@@ -306,7 +335,8 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
             futures: dict = {}
             try:
                 for job in todo:
-                    futures[pool.submit(_run_job, job.fn, job.kwargs)] = job
+                    futures[pool.submit(_run_job, job.fn, job.kwargs,
+                                        str(_marker(out, job)))] = job
                 for fut in as_completed(futures):
                     job = futures[fut]
                     data = fut.result()
