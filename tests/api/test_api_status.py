@@ -63,6 +63,23 @@ def test_evals_prints_each_checkpoints_curve_so_far(train_run, capsys):
     assert line.startswith("    evaluations (step: score): 50: ") and " · 100: " in line
     assert status_mod._evals_line([(10, None), (20, float("nan")), (30, -1.5)]) == (
         "    evaluations (step: score): 10: - · 20: - · 30: -1.5")
+    # a batched cell: each evaluation's lowest and highest run beside the mean
+    assert status_mod._evals_line([(10, -50.0), (20, None)], [(-150.0, 12.5), None]) == (
+        "    evaluations (step: mean (lowest…highest run)): 10: -50 (-150…12.5) · 20: -")
+
+
+def test_a_batched_cell_reports_its_lowest_and_highest_run(tmp_path):
+    import numpy as np
+
+    payload = {"agent": {"t": 200}, "actions": np.zeros((400, 3)), "seconds": 10.0,
+               "episodes": [np.array([[50.0, 1.0]])] * 3,
+               "evals": np.array([[100.0, -300.0, 20.0, 40.0], [200.0, 10.0, np.nan, 30.0]])}
+    info = status_mod._train_progress(payload)
+    assert info["evals"] == [(100, -80.0), (200, 20.0)]
+    assert info["eval_ranges"] == [(-300.0, 40.0), (10.0, 30.0)]
+    one = status_mod._train_progress({**payload, "episodes": payload["episodes"][:1],
+                                      "evals": payload["evals"][:, :2]})
+    assert "eval_ranges" not in one  # one run: its score is the whole story
 
 
 def test_a_checkpoint_gives_the_rate_of_its_latest_stretch(train_run):

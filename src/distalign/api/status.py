@@ -126,7 +126,14 @@ def _train_progress(payload: dict) -> dict:
         rows = evals.tolist()
         info["evals"] = [(int(r[0]), _mean(r[1:])) for r in rows]  # mean over the runs
         info["eval_step"], info["eval"] = info["evals"][-1]
+        if len(runs) > 1:  # a batched cell: its lowest and highest run, where one collapses
+            info["eval_ranges"] = [_range(r[1:]) for r in rows]
     return info
+
+
+def _range(values: list[float]) -> tuple[float, float] | None:
+    finite = [v for v in values if math.isfinite(v)]
+    return (min(finite), max(finite)) if finite else None
 
 
 def _preference_progress(path: Path, kind: str, payload: dict) -> dict:
@@ -309,12 +316,21 @@ def _rate(c: dict) -> str:
     return rate
 
 
-def _evals_line(evals: list[tuple[int, float | None]]) -> str:
+def _evals_line(evals: list[tuple[int, float | None]],
+                ranges: list[tuple[float, float] | None] | None = None) -> str:
     """``evaluations (step: score): 10,000: -150 · 20,000: -98.1 · ...``: a run's curve so
-    far, ``-`` where a score is missing."""
-    cells = [f"{t:,}: " + ("-" if v is None or not math.isfinite(v) else f"{v:.3g}")
-             for t, v in evals]
-    return "    evaluations (step: score): " + " · ".join(cells)
+    far, ``-`` where a score is missing. With ``ranges`` (a batched cell's lowest and
+    highest run at each evaluation): ``20,000: -98.1 (-210…12.5)``, so that one seed's
+    collapse is not hidden in the mean."""
+    def cell(i: int, t: int, v: float | None) -> str:
+        text = f"{t:,}: " + ("-" if v is None or not math.isfinite(v) else f"{v:.3g}")
+        if ranges is not None and ranges[i] is not None:
+            text += f" ({ranges[i][0]:.3g}…{ranges[i][1]:.3g})"
+        return text
+
+    head = "score" if ranges is None else "mean (lowest…highest run)"
+    return f"    evaluations (step: {head}): " + " · ".join(
+        cell(i, t, v) for i, (t, v) in enumerate(evals))
 
 
 def format_status(s: dict, now: float | None = None, evals: bool = False) -> str:
@@ -340,7 +356,7 @@ def format_status(s: dict, now: float | None = None, evals: bool = False) -> str
     for c in s["checkpoints"]:
         lines.append(f"  {c['file']}: {_progress(c)}; saved {_ago(c['saved'], now)}")
         if evals and c.get("evals"):
-            lines.append(_evals_line(c["evals"]))
+            lines.append(_evals_line(c["evals"], c.get("eval_ranges")))
     if not s["parts"] and not s["checkpoints"]:
         lines.append("  no parts or checkpoints yet")
     return "\n".join(lines) + "\n"
