@@ -4,8 +4,8 @@ Long studies run for hours in the background and are resumed by rerunning their 
 the question a user keeps asking is "is it still going, and how far has it got?". The
 answer is on disk already: ``OUT/run.json`` (:mod:`distalign.rundir`) says what made the
 directory, the lock file says whether a process holds it, the study parts say which jobs
-are done, and each checkpoint says how many steps its run has taken. This module reads them
-and nothing else: it never takes the directory's lock (taking it, even for a moment, could
+are done (and their ``.running`` markers which are being computed), and each checkpoint
+says how many steps its run has taken. This module reads them and nothing else: it never takes the directory's lock (taking it, even for a moment, could
 make a run that starts at that moment fail as "in use"), never writes, and reports a
 damaged checkpoint as a line instead of failing the whole report.
 
@@ -22,6 +22,7 @@ import math
 import os
 import socket
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -172,7 +173,7 @@ def _job_list(path: Path) -> list[str] | None:
 
 
 def _parts_line(done: int, planned: int | None, to_go: list[str],
-                running: list[str] = ()) -> str:
+                running: Sequence[str] = ()) -> str:
     """``3 of 4 finished; to go: a (running), b`` (a few names, then how many more; the
     running ones first)."""
     if planned is None:
