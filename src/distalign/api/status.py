@@ -5,9 +5,10 @@ the question a user keeps asking is "is it still going, and how far has it got?"
 answer is on disk already: ``OUT/run.json`` (:mod:`distalign.rundir`) says what made the
 directory, the lock file says whether a process holds it, the study parts say which jobs
 are done (and their ``.running`` markers which are being computed), and each checkpoint
-says how many steps its run has taken. This module reads them and nothing else: it never takes the directory's lock (taking it, even for a moment, could
-make a run that starts at that moment fail as "in use"), never writes, and reports a
-damaged checkpoint as a line instead of failing the whole report.
+says how many steps its run has taken. This module reads them and nothing else: it never
+takes the directory's lock (taking it, even for a moment, could make a run that starts at
+that moment fail as "in use"), never writes, and reports a damaged checkpoint as a line
+instead of failing the whole report.
 
 Whether the run is alive is read from ``/proc/locks`` on Linux (the flock on
 ``OUT/.distalign.lock`` is held exactly as long as the run lives, however it ended). Where
