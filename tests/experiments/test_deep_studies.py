@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from distalign.cli import main
 from distalign.experiments.deep_pqr import run_atari, run_lunarlander, run_minatar
@@ -70,6 +71,47 @@ def test_a_study_reports_its_finished_cells_before_the_rest(tmp_path, monkeypatc
     assert res["complete"] and not res["pending"] and "ordering" in res
     assert res["cells"]["LunarLander-v3/pqr"] == pqr  # reloaded from its part
     assert "not finished yet" not in (tmp_path / "table.md").read_text()
+
+
+def test_lunarlander_paper_blocks_holds_the_target_fixed_over_each_block_of_updates():
+    """The zoo's reading of Table A.1's LunarLander column: 256 updates every 256 steps,
+    the target copied between blocks, so within a block every update sees one target."""
+    from distalign.distributional.agent import QuantileAgent
+    from distalign.distributional.config import PRESETS, AgentConfig
+    from distalign.experiments.deep_pqr import STUDY_PRESETS
+
+    blocks, paper = STUDY_PRESETS["lunarlander"]["paper-blocks"], \
+        STUDY_PRESETS["lunarlander"]["paper"]
+    assert {k: v for k, v in blocks.items() if k != "agent"} == \
+        {k: v for k, v in paper.items() if k != "agent"}
+    values = {**PRESETS["lunarlander"], **blocks["agent"], "start_steps": 16,
+              "batch_size": 8, "hidden": (16,), "n_quantiles": 8, "memory_size": 64}
+    cfg = AgentConfig(algo="qrdqn", **values)
+    assert (cfg.update_interval, cfg.gradient_steps, cfg.target_update_interval) == (256, 256, 1)
+    import gymnasium as gym
+
+    space = gym.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+    agent = QuantileAgent([cfg], space, 2, [0], capacity=600)
+    seen = []
+    real = agent.update
+
+    def update():
+        seen.append((agent.t, [p.detach().clone() for p in agent.target_net.parameters()]))
+        return real()
+
+    agent.update = update
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (1, 3)).astype(np.float32)
+    for _ in range(512):
+        nxt = rng.uniform(-1, 1, (1, 3)).astype(np.float32)
+        agent.observe(obs, agent.act(obs), np.ones(1, np.float32), nxt, np.zeros(1, bool))
+        obs = nxt
+    assert [t for t, _ in seen] == [256] * 256 + [512] * 256
+    first, second = seen[:256], seen[256:]
+    for block in (first, second):  # one target for the whole block
+        assert all(all(torch.equal(a, b) for a, b in zip(block[0][1], w, strict=True))
+                   for _, w in block)
+    assert not all(torch.equal(a, b) for a, b in zip(first[0][1], second[0][1], strict=True))
 
 
 def _by_step(out, algo):

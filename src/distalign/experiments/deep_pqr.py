@@ -58,6 +58,18 @@ STUDY_PRESETS = {
         "paper": {"envs": ["LunarLander-v3"], "algos": ["pqr", "qrdqn", "pdltv", "dltv"],
                   "seeds": 5, "steps": 500_000, "eval_every": 10_000, "eval_episodes": 10,
                   "agent_preset": "lunarlander", "agent": {}},
+        # `paper` with Table A.1's "update interval 1, target update interval 1" read as the
+        # zoo applies the same values (its QR-DQN LunarLander settings, which the column's
+        # numbers match): 256 gradient steps every 256 agent steps, the target copied between
+        # blocks, so each block bootstraps from one fixed network; still one update per agent
+        # step on average. The 256 updates of a block share the criterion's draw of the
+        # block's last step (Alg. 1 draws once per step). Our reading, offered because under
+        # the literal one QR-DQN's training return fell as epsilon annealed (docs/results/
+        # lunarlander.md) while the zoo's recipe passes its control.
+        "paper-blocks": {"envs": ["LunarLander-v3"], "algos": ["pqr", "qrdqn", "pdltv", "dltv"],
+                         "seeds": 5, "steps": 500_000, "eval_every": 10_000,
+                         "eval_episodes": 10, "agent_preset": "lunarlander",
+                         "agent": {"update_interval": 256, "gradient_steps": 256}},
     },
     "minatar": {
         # quick: all five games, PQR / QR-DQN / IQN / DLTV, 2 seeds, 20k steps (learning has
