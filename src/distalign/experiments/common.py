@@ -151,8 +151,13 @@ def load_job_part(out: Path, job: Job) -> dict[str, np.ndarray] | None:
     data, saved = _load_part(path, (digest, job.digest()))
     if data is not None and saved != digest:
         with contextlib.suppress(OSError, OutputError):  # read-only: taken, not rewritten
-            save_part(path, digest, data)
+            save_job_part(out, job, data)
     return data
+
+
+def save_job_part(out: Path, job: Job, data: dict[str, np.ndarray]) -> None:
+    """A finished job's arrays into ``out/parts``, under its folder-relative digest."""
+    save_part(_part_path(out, job), job.digest(out), data)
 
 
 def save_part(path: Path, digest: str, data: dict[str, np.ndarray]) -> None:
@@ -320,7 +325,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
             for job in todo:
                 with _running(_marker(out, job)):
                     data = job.fn(**job.kwargs)
-                save_part(_part_path(out, job), job.digest(out), data)
+                save_job_part(out, job, data)
                 results[job.key] = data
                 bar.update(len(results))
                 if on_part is not None and len(results) < len(jobs):
@@ -340,7 +345,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
                 for fut in as_completed(futures):
                     job = futures[fut]
                     data = fut.result()
-                    save_part(_part_path(out, job), job.digest(out), data)
+                    save_job_part(out, job, data)
                     results[job.key] = data
                     bar.update(len(results))
                     if on_part is not None and len(results) < len(jobs):
@@ -372,7 +377,7 @@ def _collect_stopped(futures: dict, out: Path, results: dict) -> None:
             data = fut.result()
         except (CancelledError, BrokenProcessPool, KeyboardInterrupt):
             continue
-        save_part(_part_path(out, job), job.digest(out), data)
+        save_job_part(out, job, data)
         results[job.key] = data
 
 
