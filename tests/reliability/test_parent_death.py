@@ -7,6 +7,8 @@ dependency)."""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -146,16 +148,25 @@ def test_reproduce_nchain_workers_exit_when_the_cli_is_killed(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=_env())
 
+    in_a_job: set[int] = set()
+
     def workers() -> list[int] | None:
+        """The two spawn workers, once each has been seen inside a job. A worker's guards
+        are set up by its pool initializer, so a worker that still imports torch (for many
+        seconds on a loaded machine) cannot act on its parent's death yet; each job's
+        ``parts/KEY.running`` marker, written by the worker with its pid, says it is past
+        that point."""
+        for marker in (tmp_path / "out" / "parts").glob("*.running"):
+            with contextlib.suppress(OSError, ValueError, KeyError):
+                in_a_job.add(int(json.loads(marker.read_text())["pid"]))
         kids = [p for p in _children(proc.pid) if "multiprocessing" in _cmdline(p)
                 and "resource_tracker" not in _cmdline(p)]
-        return kids if len(kids) >= 2 else None
+        return kids if len(kids) >= 2 and set(kids) <= in_a_job else None
 
     try:
-        busy = _wait_for(workers, START_TIMEOUT, proc, "two spawn workers")
+        busy = _wait_for(workers, START_TIMEOUT, proc, "two spawn workers inside their jobs")
         tracker = [p for p in _children(proc.pid) if "resource_tracker" in _cmdline(p)]
         assert tracker
-        time.sleep(1.0)  # let the workers get into their jobs (importing torch, training)
         _kill_and_check(proc, busy, tracker)
     finally:
         if proc.poll() is None:

@@ -319,17 +319,21 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
         with contextlib.suppress(OSError):
             _marker(out, job).unlink()
     bar = Progress(len(jobs), f"{label} (jobs)", enabled=progress, done=len(results), every=1)
+
+    def finished(job: Job, data: dict[str, np.ndarray]) -> None:
+        save_job_part(out, job, data)
+        results[job.key] = data
+        bar.update(len(results))
+        if on_part is not None and len(results) < len(jobs):  # the caller reports the last
+            on_part(dict(results))
+
     if workers <= 1 or len(todo) <= 1:
         _init_worker()
         try:
             for job in todo:
                 with _running(_marker(out, job)):
                     data = job.fn(**job.kwargs)
-                save_job_part(out, job, data)
-                results[job.key] = data
-                bar.update(len(results))
-                if on_part is not None and len(results) < len(jobs):
-                    on_part(dict(results))
+                finished(job, data)
         except stopping.StopRequested as e:
             bar.close()
             kept = f"the finished jobs in {out / 'parts'}"
@@ -343,13 +347,7 @@ def run_jobs(jobs: Sequence[Job], out: Path, workers: int, progress: bool,
                     futures[pool.submit(_run_job, job.fn, job.kwargs,
                                         str(_marker(out, job)))] = job
                 for fut in as_completed(futures):
-                    job = futures[fut]
-                    data = fut.result()
-                    save_job_part(out, job, data)
-                    results[job.key] = data
-                    bar.update(len(results))
-                    if on_part is not None and len(results) < len(jobs):
-                        on_part(dict(results))
+                    finished(futures[fut], fut.result())
             except stopping.StopRequested as e:
                 stop_workers(pool)
                 before = len(results)
